@@ -1,0 +1,920 @@
+"""Dynamics identification of the arm (paper §3.1, eqs. 5-7): standard and base parameters,
+processing of measured data, OLS/WLS estimation, physical-consistency check, validation.
+
+Standard parameters (paper eq. 5: 15 per joint), per joint j in model order::
+
+    link_j.(m, mcx, mcy, mcz, Ixx, Ixy, Iyy, Ixz, Iyz, Izz)     pinocchio's order (control.md P11):
+                                                              ``model.inertias[j].toDynamicParameters()``,
+                                                              inertia about the JOINT frame origin
+    joint_j.armature                                          reflected rotor inertia, τ += Ia_j·q̈_j
+    joint_j.(fv1, fv2, fc, fo)                                friction eq. (4), controller.friction
+
+``standard_regressor`` = [pin.computeJointTorqueRegressor | diag(q̈) | FrictionModel.regressor]
+with its columns permuted into the per-joint blocks above, so τ = Y_s(q, q̇, q̈)·π_s exactly
+(pinocchio's regressor does not contain armature or friction, control.md §3.2).
+
+Base parameters (paper eq. 6; Gautier 1991): :func:`compute_base_parameters` stacks Y_s over random
+(q, q̇, q̈) samples, normalises every column to unit norm, and finds the numerical rank r with a
+column-pivoted QR. Columns are then taken as independent in a fixed PREFERENCE order (friction,
+armature, then the inertial parameters, proximal link first) whenever their component outside the
+span of the already chosen ones exceeds the same tolerance (an unpivoted QR in that order); the
+count must equal the pivoted-QR rank. With W = [W1 W2] (independent, dependent) and W2 = W1·β
+(β = R1⁻¹R2 from the QR of [W1 W2]), τ = W1·(π1 + β·π2): base parameter i is π1_i + Σ_k β_ik·π2_k.
+
+Rank tolerance. Entries of the normalised matrix are O(1) and computed in double precision by
+pinocchio's recursions, so exact (structural) dependencies show up at ~1e-15. The textbook
+numerical-rank threshold is max(m, n)·eps·|R11| (≈ 1e-12 here); we use a relative tolerance of
+``DEFAULT_RANK_TOLERANCE`` = 1e-4 instead, i.e. a column whose component outside the span of the
+others is below 1e-4 of its norm counts as dependent. Justification: the URDF's kinematic data are
+given to 4-5 significant digits (lengths to 0.1 mm on ~0.3 m, angles as 1.5708 = π/2 − 3.7e-6), so
+dependencies that hold only up to ~1e-5 are artefacts of that rounding, not information. For
+arm6 the spectrum of pivots has exactly one such entry: with tol = max(m, n)·eps·|R11|·1e3 the rank
+is 65, the extra direction being joint2.armature − link2.Izz, separable only through the 3.7e-6 rad
+deviation of joint 2's axis from perpendicular to joint 1 (pivot 4.8e-6; identifying it from data
+with 2 ‰ torque noise gives ±tens of kg·m²). With 1e-4 the rank is 64 and every remaining pivot is
+> 0.3, so the choice is not marginal (see ``BaseParameterSet.pivots``). Pass ``rank_tolerance`` to
+override. Because near-dependent (not exactly dependent) columns can be grouped this way,
+estimation fits π1 with the dependent parameters fixed at their nominal values (τ − W2·π2_nom =
+W1·π1); the identified model is then EXACTLY Y_s·π_s with π_s = (π1, π2_nom), and equals
+Y_b·β_b (β_b = π1 + β·π2_nom) up to the near-dependency residual (< 1e-6 relative for arm6).
+
+Measured data (:func:`process_samples`), as practice has it (control.md §3.4): t, q (encoder,
+quantised), optionally q̇ (drive velocity), τ (per-mille torque: quantised, noisy) at 1 kHz →
+zero-phase Butterworth low-pass (sosfiltfilt) of q, q̇ and τ with the same filter → q̇, q̈ by central
+differences of filtered q (np.gradient, second order) → trim filter edges → decimate (the low-pass
+is the anti-alias filter) → per joint, drop the rows (samples of THAT joint's torque equation;
+friction of joint j only enters row j) where |q̇_j| < threshold or q̇_j changes sign within a guard
+time (the sign of q̇ is ambiguous there and the filtered τ smears the Coulomb step; P10).
+
+Estimation (:func:`identify`): OLS, then WLS with per-joint weights 1/σ_j, σ_j² = ‖ρ_j‖²/(N_j − r·N_j/N)
+from the OLS residuals ρ_j (Gautier & Poignet 2001); parameter standard deviations from
+σ²(WᵀW)⁻¹ of the weighted problem. Excitations that leave the base regressor rank-deficient are
+refused (ValueError naming joints/parameters). Consistency (:func:`check_consistency`):
+π_s reconstructed from β_b and the nominal URDF, then per link mass > 0, pseudo-inertia ≻ 0,
+principal central moments > 0 and triangle inequalities; armature ≥ 0, fv1, fc ≥ 0 where
+identified. Violations are reported in ``IdentificationResult.violations``, never corrected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import pinocchio as pin
+import scipy.linalg as sla
+from scipy import signal
+
+from .friction import FrictionModel
+
+__all__ = [
+    "INERTIAL_FIELDS",
+    "FRICTION_FIELDS",
+    "PARAMS_PER_JOINT",
+    "DEFAULT_RANK_TOLERANCE",
+    "joint_names",
+    "link_names",
+    "standard_parameter_names",
+    "nominal_standard_parameters",
+    "standard_regressor",
+    "stacked_standard_regressor",
+    "BaseParameterSet",
+    "compute_base_parameters",
+    "MeasuredSamples",
+    "ProcessingOptions",
+    "ProcessedData",
+    "process_samples",
+    "check_excitation",
+    "IdentificationResult",
+    "identify",
+    "check_consistency",
+    "predict_torque",
+    "validate",
+    "SensorModel",
+    "synthesize_measurements",
+    "nrmse",
+]
+
+INERTIAL_FIELDS = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")  # pinocchio order
+FRICTION_FIELDS = ("fv1", "fv2", "fc", "fo")
+PARAMS_PER_JOINT = len(INERTIAL_FIELDS) + 1 + len(FRICTION_FIELDS)  # 15, paper §3.1
+DEFAULT_RANK_TOLERANCE = 1e-4  # relative, on unit-norm columns; see module docstring
+# Preference for which parameter of a dependent group is kept as the independent one (friction and
+# armature first: they are unknown a priori; then inertia terms before first moments and masses, so
+# that a child's mass/first moments are grouped into the parent's inertia as in Khalil's rules).
+_INERTIAL_PREFERENCE = ("Izz", "Ixx", "Iyy", "Ixy", "Ixz", "Iyz", "mcx", "mcy", "mcz", "m")
+
+
+# ----------------------------------------------------------------------------------------------
+# names and standard regressor
+# ----------------------------------------------------------------------------------------------
+def _check_model(pin_model: pin.Model) -> int:
+    n = pin_model.nv
+    if pin_model.nq != n or pin_model.njoints != n + 1:
+        raise ValueError(
+            f"pinocchio model has nq={pin_model.nq}, nv={n}, njoints={pin_model.njoints}: only fixed-base "
+            "chains of 1-DoF joints are supported"
+        )
+    return n
+
+
+def joint_names(pin_model: pin.Model) -> list[str]:
+    """Joint names in model order (pinocchio joints 1..n)."""
+    _check_model(pin_model)
+    return [str(pin_model.names[j]) for j in range(1, pin_model.njoints)]
+
+
+def link_names(pin_model: pin.Model) -> list[str]:
+    """Name of the (first) body frame carried by each joint, i.e. the URDF child link."""
+    n = _check_model(pin_model)
+    names: list[str | None] = [None] * n
+    for f in pin_model.frames:
+        if f.type == pin.FrameType.BODY and 1 <= f.parentJoint <= n and names[f.parentJoint - 1] is None:
+            names[f.parentJoint - 1] = str(f.name)
+    return [nm if nm is not None else f"body{j + 1}" for j, nm in enumerate(names)]
+
+
+def standard_parameter_names(pin_model: pin.Model) -> list[str]:
+    """15·n names, e.g. "link3.m", "link3.mcx", ..., "joint3.armature", "joint3.fv1", ... ."""
+    out: list[str] = []
+    for jn, ln in zip(joint_names(pin_model), link_names(pin_model)):
+        out += [f"{ln}.{f}" for f in INERTIAL_FIELDS]
+        out.append(f"{jn}.armature")
+        out += [f"{jn}.{f}" for f in FRICTION_FIELDS]
+    return out
+
+
+def nominal_standard_parameters(
+    pin_model: pin.Model, armature: np.ndarray | None = None, friction: FrictionModel | None = None
+) -> np.ndarray:
+    """π_s of a model: inertias of ``pin_model``, armature (default ``pin_model.armature``) and
+    friction (default none), in :func:`standard_parameter_names` order."""
+    n = _check_model(pin_model)
+    arm = np.asarray(pin_model.armature if armature is None else armature, dtype=float).reshape(-1)
+    fr = np.zeros(4 * n) if friction is None else friction.to_vector()
+    if arm.size != n or fr.size != 4 * n:
+        raise ValueError(f"armature/friction sizes {arm.size}/{fr.size // 4} do not match {n} joints")
+    pi = np.empty(PARAMS_PER_JOINT * n)
+    for j in range(n):
+        b = PARAMS_PER_JOINT * j
+        pi[b : b + 10] = pin_model.inertias[j + 1].toDynamicParameters()
+        pi[b + 10] = arm[j]
+        pi[b + 11 : b + 15] = fr[4 * j : 4 * j + 4]
+    return pi
+
+
+def _column_permutation(n: int) -> np.ndarray:
+    """perm such that [Y_pin | diag(q̈) | Y_f][:, perm] is in per-joint 15-blocks."""
+    perm = np.empty(PARAMS_PER_JOINT * n, dtype=int)
+    for j in range(n):
+        b = PARAMS_PER_JOINT * j
+        perm[b : b + 10] = np.arange(10 * j, 10 * j + 10)
+        perm[b + 10] = 10 * n + j
+        perm[b + 11 : b + 15] = 11 * n + 4 * j + np.arange(4)
+    return perm
+
+
+def _sign(qd: np.ndarray, sign_velocity_rad_s: float) -> np.ndarray:
+    return np.tanh(qd / sign_velocity_rad_s) if sign_velocity_rad_s > 0.0 else np.sign(qd)
+
+
+def standard_regressor(
+    pin_model: pin.Model,
+    q: np.ndarray,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    sign_velocity_rad_s: float = 0.0,
+    data: pin.Data | None = None,
+) -> np.ndarray:
+    """Y_s (n × 15n) with τ = Y_s·π_s (rigid body incl. gravity + armature + friction eq. 4)."""
+    n = _check_model(pin_model)
+    data = pin_model.createData() if data is None else data
+    q, qd, qdd = (np.asarray(x, dtype=float).reshape(n) for x in (q, qd, qdd))
+    y = np.empty((n, PARAMS_PER_JOINT * n))
+    yp = pin.computeJointTorqueRegressor(pin_model, data, q, qd, qdd)
+    fr = FrictionModel.zeros(n, sign_velocity_rad_s).regressor(qd)
+    full = np.hstack([yp, np.diag(qdd), fr])
+    y[:] = full[:, _column_permutation(n)]
+    return y
+
+
+def stacked_standard_regressor(
+    pin_model: pin.Model,
+    q: np.ndarray,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    sign_velocity_rad_s: float = 0.0,
+    sign_qd: np.ndarray | None = None,
+    columns: np.ndarray | None = None,
+    data: pin.Data | None = None,
+) -> np.ndarray:
+    """Stacked Y_s for N samples (arrays N × n): rows k·n + j (sample-major), (N·n) × 15n.
+
+    ``sign_qd`` (N × n) optionally gives the sign used in the friction columns (e.g. from the
+    measured velocity) instead of sign(qd); ``columns`` selects a subset of standard columns.
+    """
+    n = _check_model(pin_model)
+    q, qd, qdd = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (q, qd, qdd))
+    N = q.shape[0]
+    if q.shape != (N, n) or qd.shape != (N, n) or qdd.shape != (N, n):
+        raise ValueError(f"q, qd, qdd must be N × {n}; got {q.shape}, {qd.shape}, {qdd.shape}")
+    data = pin_model.createData() if data is None else data
+    W = np.zeros((N, n, PARAMS_PER_JOINT * n))
+    inert = np.array([PARAMS_PER_JOINT * j + i for j in range(n) for i in range(10)])
+    for k in range(N):
+        W[k][:, inert] = pin.computeJointTorqueRegressor(pin_model, data, q[k], qd[k], qdd[k])
+    s = _sign(qd, sign_velocity_rad_s) if sign_qd is None else np.asarray(sign_qd, dtype=float)
+    j = np.arange(n)
+    b = PARAMS_PER_JOINT * j
+    W[:, j, b + 10] = qdd
+    W[:, j, b + 11] = qd
+    W[:, j, b + 12] = s * qd * qd
+    W[:, j, b + 13] = s
+    W[:, j, b + 14] = 1.0
+    W = W.reshape(N * n, PARAMS_PER_JOINT * n)
+    return W if columns is None else W[:, columns]
+
+
+# ----------------------------------------------------------------------------------------------
+# base parameters
+# ----------------------------------------------------------------------------------------------
+def _fmt_coef(c: float) -> str:
+    return f"{c:.6g}"
+
+
+@dataclass
+class BaseParameterSet:
+    """Structural base parameter set of a model (Gautier's numerical method).
+
+    ``independent[i]`` is the standard column kept for base parameter i; base value
+    β_b = π_s[independent] + beta @ π_s[dependent]; base regressor = Y_s[:, independent].
+    ``unidentifiable`` lists standard parameters with an identically zero column (no effect at all).
+    """
+
+    standard_names: list[str]
+    independent: np.ndarray
+    dependent: np.ndarray
+    beta: np.ndarray  # r × (s − r)
+    tolerance: float
+    pivots: np.ndarray  # |R_ii| of the pivoted QR of the normalised stacked regressor (descending)
+    unidentifiable: list[str]
+    sign_velocity_rad_s: float = 0.0
+    n_joints: int = 0
+
+    @property
+    def rank(self) -> int:
+        return int(self.independent.size)
+
+    @property
+    def base_parameter_count(self) -> int:
+        return self.rank
+
+    @property
+    def names(self) -> list[str]:
+        """Name of each base parameter = name of its independent standard parameter."""
+        return [self.standard_names[i] for i in self.independent]
+
+    def combination(self, i: int) -> dict[str, float]:
+        """Standard parameters (name → coefficient) that base parameter i stands for."""
+        out = {self.standard_names[self.independent[i]]: 1.0}
+        for k, c in zip(self.dependent, self.beta[i]):
+            if c != 0.0:
+                out[self.standard_names[k]] = float(c)
+        return out
+
+    def combination_string(self, i: int) -> str:
+        """E.g. "link2.Izz + 0.0831*link3.m - 1*link3.Iyy"."""
+        parts = []
+        for k, (name, c) in enumerate(self.combination(i).items()):
+            if k == 0:
+                parts.append(name)
+            elif c == 1.0:
+                parts.append(f"+ {name}")
+            elif c == -1.0:
+                parts.append(f"- {name}")
+            else:
+                parts.append(f"{'+' if c > 0 else '-'} {_fmt_coef(abs(c))}*{name}")
+        return " ".join(parts)
+
+    def combination_strings(self) -> list[str]:
+        return [self.combination_string(i) for i in range(self.rank)]
+
+    def base_values(self, pi_standard: np.ndarray) -> np.ndarray:
+        pi = np.asarray(pi_standard, dtype=float)
+        return pi[self.independent] + self.beta @ pi[self.dependent]
+
+    def standard_from_base(self, beta_b: np.ndarray, pi_nominal: np.ndarray) -> np.ndarray:
+        """Full π_s: dependent parameters from ``pi_nominal``, independent ones π1 = β_b − β·π2."""
+        pi = np.array(pi_nominal, dtype=float, copy=True)
+        pi[self.independent] = np.asarray(beta_b, dtype=float) - self.beta @ pi[self.dependent]
+        return pi
+
+    def parameters_of_joint(self, j: int) -> list[int]:
+        """Base-parameter indices whose combination involves joint j's 15 standard parameters."""
+        lo, hi = PARAMS_PER_JOINT * j, PARAMS_PER_JOINT * (j + 1)
+        out = []
+        for i in range(self.rank):
+            if lo <= self.independent[i] < hi or np.any(self.beta[i][(self.dependent >= lo) & (self.dependent < hi)]):
+                out.append(i)
+        return out
+
+
+def compute_base_parameters(
+    pin_model: pin.Model,
+    n_samples: int = 300,
+    seed: int = 0,
+    sign_velocity_rad_s: float = 0.0,
+    rank_tolerance: float | None = None,
+) -> BaseParameterSet:
+    """Base parameter set from a regressor stacked over ``n_samples`` random states.
+
+    q ~ U(−π, π) (structure does not depend on joint limits), q̇, q̈ ~ N(0, 1); exact sign unless
+    ``sign_velocity_rad_s`` > 0. ``rank_tolerance`` is relative to unit-norm columns (module
+    docstring; default ``DEFAULT_RANK_TOLERANCE``).
+    """
+    n = _check_model(pin_model)
+    rng = np.random.default_rng(seed)
+    Q = rng.uniform(-np.pi, np.pi, (n_samples, n))
+    QD = rng.normal(size=(n_samples, n))
+    QDD = rng.normal(size=(n_samples, n))
+    W = stacked_standard_regressor(pin_model, Q, QD, QDD, sign_velocity_rad_s)
+    names = standard_parameter_names(pin_model)
+    s = W.shape[1]
+    norms = np.linalg.norm(W, axis=0)
+    zero = norms <= 1e-12 * norms.max()
+    nz = np.flatnonzero(~zero)
+    Ws = W[:, nz] / norms[nz]
+    tol = DEFAULT_RANK_TOLERANCE if rank_tolerance is None else float(rank_tolerance)
+    _, R, _ = sla.qr(Ws, mode="economic", pivoting=True)
+    pivots = np.abs(np.diag(R))
+    rank = int(np.sum(pivots > tol * pivots[0]))
+
+    # preference order; greedy unpivoted QR (modified Gram-Schmidt with re-orthogonalisation)
+    pref: list[int] = []
+    for j in range(n):
+        pref += [PARAMS_PER_JOINT * j + 11 + i for i in range(4)]
+    pref += [PARAMS_PER_JOINT * j + 10 for j in range(n)]
+    for j in range(n):
+        pref += [PARAMS_PER_JOINT * j + INERTIAL_FIELDS.index(f) for f in _INERTIAL_PREFERENCE]
+    col_of = {c: i for i, c in enumerate(nz)}
+    basis = np.zeros((Ws.shape[0], 0))
+    chosen: list[int] = []
+    for c in pref:
+        if c not in col_of:
+            continue
+        v = Ws[:, col_of[c]].copy()
+        for _ in range(2):
+            v -= basis @ (basis.T @ v)
+        nv_ = np.linalg.norm(v)
+        if nv_ > tol * pivots[0]:
+            chosen.append(c)
+            basis = np.column_stack([basis, v / nv_])
+    if len(chosen) != rank:
+        raise RuntimeError(
+            f"base parameters: greedy selection found {len(chosen)} independent columns but the pivoted "
+            f"QR rank is {rank} (tolerance {tol:g}); the tolerance sits inside the pivot spectrum "
+            f"{np.array2string(pivots, precision=2)}"
+        )
+    independent = np.array(sorted(chosen))  # base parameters in standard order
+    dependent = np.array([c for c in range(s) if c not in set(chosen)], dtype=int)
+    # β from the QR of [W1 W2] (unscaled β = D1⁻¹ β_s D2)
+    W1 = W[:, independent] / norms[independent]
+    dep_norm = np.where(norms[dependent] > 0, norms[dependent], 1.0)
+    W2 = W[:, dependent] / dep_norm
+    Qf, R1 = np.linalg.qr(W1)
+    beta_s = sla.solve_triangular(R1, Qf.T @ W2)
+    beta = beta_s / norms[independent][:, None] * dep_norm[None, :]
+    beta[:, zero[dependent]] = 0.0
+    beta[np.abs(beta_s) < 1e-10] = 0.0  # round-off of exact dependencies
+    return BaseParameterSet(
+        standard_names=names,
+        independent=independent,
+        dependent=dependent,
+        beta=beta,
+        tolerance=tol,
+        pivots=pivots,
+        unidentifiable=[names[i] for i in np.flatnonzero(zero)],
+        sign_velocity_rad_s=float(sign_velocity_rad_s),
+        n_joints=n,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# measured data
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class MeasuredSamples:
+    """One recorded run: t (N,), q (N × n) [rad], tau (N × n) [N·m], optional qd (N × n) [rad/s]
+    (drive-reported velocity: used for the friction sign / slow-sample selection)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    tau: np.ndarray
+    qd: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.t = np.asarray(self.t, dtype=float).reshape(-1)
+        self.q = np.atleast_2d(np.asarray(self.q, dtype=float))
+        self.tau = np.atleast_2d(np.asarray(self.tau, dtype=float))
+        N = self.t.size
+        if self.q.shape[0] != N or self.tau.shape != self.q.shape:
+            raise ValueError(f"MeasuredSamples: t {self.t.shape}, q {self.q.shape}, tau {self.tau.shape} inconsistent")
+        if self.qd is not None:
+            self.qd = np.atleast_2d(np.asarray(self.qd, dtype=float))
+            if self.qd.shape != self.q.shape:
+                raise ValueError(f"MeasuredSamples: qd {self.qd.shape} != q {self.q.shape}")
+
+
+@dataclass
+class ProcessingOptions:
+    """Filtering / selection settings (defaults for 1 kHz data and a 0.1 Hz, 5-harmonic excitation)."""
+
+    cutoff_hz: float = 15.0  # Butterworth cut-off (q, q̇, τ alike); ≫ 0.5 Hz top harmonic
+    filter_order: int = 4  # per pass (sosfiltfilt doubles it, zero phase)
+    decimate_to_hz: float = 100.0  # after filtering (≥ 2·cutoff)
+    trim_s: float = 0.5  # dropped at both ends (filter transients)
+    velocity_threshold_rad_s: float = 0.05  # rows with |q̇_j| below are dropped for joint j
+    sign_guard_s: float | None = None  # rows within this time of a q̇_j sign change are dropped; None → 1.5/cutoff
+    velocity_source: str = "position"  # "position": q̇ = d/dt filtered q; "measured": filtered drive q̇
+
+    def guard_s(self) -> float:
+        return 1.5 / self.cutoff_hz if self.sign_guard_s is None else float(self.sign_guard_s)
+
+
+@dataclass
+class ProcessedData:
+    """Filtered, differentiated, decimated data; ``keep`` (N × n) marks the rows used for joint j."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    tau: np.ndarray
+    sign_qd: np.ndarray  # sign used in the friction columns
+    keep: np.ndarray
+    ptp_q: np.ndarray  # per-joint peak-to-peak position of the raw run [rad]
+    max_abs_qd: np.ndarray  # per-joint max |q̇| after filtering [rad/s]
+
+
+def process_samples(samples: MeasuredSamples, options: ProcessingOptions | None = None) -> ProcessedData:
+    """Filter (zero phase), differentiate, trim, decimate and select rows (module docstring)."""
+    o = ProcessingOptions() if options is None else options
+    t = samples.t
+    if t.size < 10:
+        raise ValueError(f"need at least 10 samples, got {t.size}")
+    dt_all = np.diff(t)
+    dt = float(np.median(dt_all))
+    if not (dt > 0 and np.all(np.abs(dt_all - dt) <= 0.01 * dt)):
+        raise ValueError(
+            f"samples are not uniformly spaced (median dt {dt:g} s, range {dt_all.min():g}..{dt_all.max():g} s); "
+            "resample or split the run first"
+        )
+    fs = 1.0 / dt
+    if not (0 < o.cutoff_hz < 0.5 * fs):
+        raise ValueError(f"cutoff_hz = {o.cutoff_hz} must be in (0, {0.5 * fs}) for {fs:g} Hz data")
+    sos = signal.butter(o.filter_order, o.cutoff_hz, btype="low", fs=fs, output="sos")
+    filt = lambda x: signal.sosfiltfilt(sos, x, axis=0)  # noqa: E731
+    q_f = filt(samples.q)
+    tau_f = filt(samples.tau)
+    qd_pos = np.gradient(q_f, dt, axis=0, edge_order=2)
+    qd_meas = filt(samples.qd) if samples.qd is not None else None
+    if o.velocity_source == "position":
+        qd = qd_pos
+    elif o.velocity_source == "measured":
+        if qd_meas is None:
+            raise ValueError("velocity_source='measured' but the samples carry no qd")
+        qd = qd_meas
+    else:
+        raise ValueError(f"velocity_source = {o.velocity_source!r}: expected 'position' or 'measured'")
+    qdd = np.gradient(qd, dt, axis=0, edge_order=2)
+    v_sel = qd_meas if qd_meas is not None else qd
+    # rows near a sign change of q̇_j: dilate the sign-change instants by the guard time
+    sgn = np.sign(v_sel)
+    change = np.zeros_like(sgn, dtype=bool)
+    change[1:] = sgn[1:] != sgn[:-1]
+    g = int(round(o.guard_s() * fs))
+    if g > 0:
+        kern = np.ones(2 * g + 1)
+        near = np.stack([np.convolve(change[:, j].astype(float), kern, mode="same") > 0 for j in range(sgn.shape[1])], axis=1)
+    else:
+        near = change
+    keep = (np.abs(v_sel) >= o.velocity_threshold_rad_s) & ~near
+    # trim + decimate
+    nt = int(round(o.trim_s * fs))
+    step = max(1, int(np.floor(fs / o.decimate_to_hz)))
+    if o.decimate_to_hz < 2 * o.cutoff_hz:
+        raise ValueError(f"decimate_to_hz = {o.decimate_to_hz} < 2·cutoff_hz = {2 * o.cutoff_hz}: aliasing")
+    idx = np.arange(nt, t.size - nt, step)
+    if idx.size < 2:
+        raise ValueError(f"run of {t.size} samples is too short for trim_s = {o.trim_s}")
+    return ProcessedData(
+        t=t[idx],
+        q=q_f[idx],
+        qd=qd[idx],
+        qdd=qdd[idx],
+        tau=tau_f[idx],
+        sign_qd=np.sign(v_sel[idx]),
+        keep=keep[idx],
+        ptp_q=np.ptp(samples.q, axis=0),
+        max_abs_qd=np.abs(qd[nt : t.size - nt]).max(axis=0),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# excitation check
+# ----------------------------------------------------------------------------------------------
+_DATA_RANK_TOL = 1e-8  # relative singular value of the column-normalised data base regressor
+
+
+def check_excitation(
+    W_base: np.ndarray,
+    base: BaseParameterSet,
+    joint_motion: Sequence[tuple[str, float, float, int]] | None = None,
+) -> float:
+    """Raise ValueError if the data base regressor (rows used) is rank-deficient vs. ``base``.
+
+    ``joint_motion``: per joint (name, peak-to-peak q [rad], max |q̇| [rad/s], rows kept), used to
+    name joints that do not move. Returns the condition number of W_base (unscaled).
+    """
+    r = base.rank
+    norms = np.linalg.norm(W_base, axis=0)
+    ok = norms > 0
+    Ws = W_base[:, ok] / norms[ok] if ok.any() else W_base
+    if Ws.shape[0] >= r and ok.all():
+        _, R, P = sla.qr(Ws, mode="economic", pivoting=True)
+        piv = np.abs(np.diag(R))
+        rank = int(np.sum(piv > _DATA_RANK_TOL * piv[0]))
+        bad = [base.names[i] for i in P[rank:]]
+    else:
+        rank = int(np.linalg.matrix_rank(Ws, tol=_DATA_RANK_TOL * np.linalg.norm(Ws, 2))) if Ws.size else 0
+        bad = [base.names[i] for i in np.flatnonzero(~ok)]
+        if ok.any() and Ws.shape[0] >= Ws.shape[1]:
+            _, R, P = sla.qr(Ws, mode="economic", pivoting=True)
+            piv = np.abs(np.diag(R))
+            rk = int(np.sum(piv > _DATA_RANK_TOL * piv[0]))
+            okidx = np.flatnonzero(ok)
+            bad += [base.names[okidx[i]] for i in P[rk:]]
+    if rank < r:
+        still = ""
+        if joint_motion is not None:
+            idle = [f"{nm} (peak-to-peak {p:.3g} rad, max |qd| {v:.3g} rad/s, {k} rows kept)"
+                    for nm, p, v, k in joint_motion if k == 0 or v < 1e-3]
+            if idle:
+                still = "; joints that do not move: " + ", ".join(idle)
+        raise ValueError(
+            f"excitation leaves the base regressor rank-deficient: rank {rank} found, {r} expected; "
+            f"unidentifiable base parameters: {', '.join(bad)}{still}"
+        )
+    s = np.linalg.svd(W_base, compute_uv=False)
+    return float(s[0] / s[-1])
+
+
+# ----------------------------------------------------------------------------------------------
+# identification
+# ----------------------------------------------------------------------------------------------
+def nrmse(err: np.ndarray, ref: np.ndarray) -> float:
+    """RMS(err) / RMS(ref)."""
+    rr = float(np.sqrt(np.mean(np.square(ref)))) if ref.size else 0.0
+    return float(np.sqrt(np.mean(np.square(err))) / rr) if rr > 0 else float("inf")
+
+
+@dataclass
+class IdentificationResult:
+    """Outcome of :func:`identify`. Arrays over base parameters follow ``base.names``."""
+
+    joint_names: list[str]
+    link_names: list[str]
+    base: BaseParameterSet
+    base_values: np.ndarray  # the estimate (WLS)
+    ols_values: np.ndarray
+    wls_values: np.ndarray
+    base_std: np.ndarray  # WLS standard deviation per base parameter
+    sigma_joint: np.ndarray  # OLS residual std per joint [N·m]
+    fit_nrmse_ols: np.ndarray
+    fit_nrmse_wls: np.ndarray
+    rows_used: np.ndarray  # per joint
+    condition_number: float  # of the unweighted data base regressor
+    condition_number_scaled: float  # same with unit-norm columns
+    standard_parameters: np.ndarray  # π_s reconstructed (dependent ones from the nominal URDF)
+    pin_model_nominal: pin.Model
+    sign_velocity_rad_s: float = 0.0
+    consistency: list[dict] = field(default_factory=list)
+    violations: list[str] = field(default_factory=list)
+    validation_nrmse: np.ndarray | None = None
+    options: ProcessingOptions | None = None
+
+    @property
+    def standard_names(self) -> list[str]:
+        return self.base.standard_names
+
+    @property
+    def standard_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in zip(self.base.standard_names, self.standard_parameters)}
+
+    @property
+    def armature(self) -> np.ndarray:
+        n = len(self.joint_names)
+        return self.standard_parameters[[PARAMS_PER_JOINT * j + 10 for j in range(n)]].copy()
+
+    @property
+    def friction(self) -> FrictionModel:
+        n = len(self.joint_names)
+        v = np.concatenate([self.standard_parameters[PARAMS_PER_JOINT * j + 11 : PARAMS_PER_JOINT * j + 15] for j in range(n)])
+        return FrictionModel.from_vector(v, self.sign_velocity_rad_s)
+
+    def relative_std_percent(self) -> np.ndarray:
+        with np.errstate(divide="ignore"):
+            return 100.0 * self.base_std / np.abs(self.base_values)
+
+    def to_pin_model(self) -> pin.Model:
+        return _pin_model_with(self.pin_model_nominal, self.standard_parameters)
+
+    def to_model(self):
+        """RigidBodyModel with the identified inertias, armature and friction: τ = Y_s·π_s."""
+        from .model import RigidBodyModel
+
+        return RigidBodyModel(self.to_pin_model(), self.friction)
+
+    def summary(self) -> str:
+        lines = [
+            f"base parameters: {self.base.rank} (tolerance {self.base.tolerance:g}), cond {self.condition_number:.4g} "
+            f"(column-scaled {self.condition_number_scaled:.4g})",
+            "joint  rows   sigma[Nm]  NRMSE_OLS  NRMSE_WLS",
+        ]
+        for j, jn in enumerate(self.joint_names):
+            lines.append(f"{jn:6s} {self.rows_used[j]:5d}  {self.sigma_joint[j]:9.4g}  {self.fit_nrmse_ols[j]:9.4g}  {self.fit_nrmse_wls[j]:9.4g}")
+        rs = self.relative_std_percent()
+        for i, nm in enumerate(self.base.combination_strings()):
+            lines.append(f"  {self.base_values[i]: .6g} ± {rs[i]:.3g}%  {nm}")
+        lines += [f"VIOLATION: {v}" for v in self.violations]
+        return "\n".join(lines)
+
+
+def _pin_model_with(pin_model_nominal: pin.Model, pi_s: np.ndarray) -> pin.Model:
+    n = _check_model(pin_model_nominal)
+    m = pin.Model(pin_model_nominal)
+    arm = np.array(m.armature, dtype=float, copy=True)
+    for j in range(n):
+        b = PARAMS_PER_JOINT * j
+        v = np.asarray(pi_s[b : b + 10], dtype=float)
+        if not v[0] > 0.0:
+            raise ValueError(
+                f"{link_names(pin_model_nominal)[j]}.m = {v[0]:g}: a pinocchio Inertia needs a positive mass; "
+                "the identified standard parameters are not physical (see IdentificationResult.violations)"
+            )
+        m.inertias[j + 1] = pin.Inertia.FromDynamicParameters(v)
+        arm[j] = pi_s[b + 10]
+    m.armature = arm
+    return m
+
+
+def _link_consistency(v: np.ndarray) -> tuple[dict, list[str]]:
+    """Checks of one link's 10 parameters; returns (report, list of failed check names)."""
+    m = float(v[0])
+    rep: dict = {"mass": m}
+    bad = []
+    if not m > 0:
+        bad.append(f"mass {m:.4g} <= 0")
+        rep["pseudo_inertia_min_eig"] = float("nan")
+        return rep, bad
+    J = pin.PseudoInertia.FromDynamicParameters(np.asarray(v, dtype=float)).toMatrix()
+    ev = np.linalg.eigvalsh(0.5 * (J + J.T))
+    rep["pseudo_inertia_min_eig"] = float(ev[0])
+    if ev[0] <= 0:
+        bad.append(f"pseudo-inertia not positive definite (min eigenvalue {ev[0]:.3g})")
+    c = v[1:4] / m
+    I_o = np.array([[v[4], v[5], v[7]], [v[5], v[6], v[8]], [v[7], v[8], v[9]]])
+    Sc = np.array([[0, -c[2], c[1]], [c[2], 0, -c[0]], [-c[1], c[0], 0]])
+    I_c = I_o - m * Sc.T @ Sc
+    p = np.linalg.eigvalsh(0.5 * (I_c + I_c.T))
+    rep["com"] = c.tolist()
+    rep["principal_moments"] = p.tolist()
+    if p[0] <= 0:
+        bad.append(f"central inertia not positive definite (principal moments {np.array2string(p, precision=3)})")
+    tri = [p[0] + p[1] - p[2], p[0] + p[2] - p[1], p[1] + p[2] - p[0]]
+    rep["triangle_margin"] = float(min(tri))
+    if min(tri) < -1e-12 * max(abs(p).max(), 1e-300):
+        bad.append(f"triangle inequality violated (margin {min(tri):.3g})")
+    return rep, bad
+
+
+def check_consistency(
+    pi_s: np.ndarray, base: BaseParameterSet, link_names_: list[str], joint_names_: list[str]
+) -> tuple[list[dict], list[str]]:
+    """Physical consistency of a reconstructed π_s. Returns (per-joint reports, violation strings).
+
+    A link's check is marked ``identified`` when at least one of its 10 parameters is an independent
+    base column (otherwise it is the nominal URDF link and its result says nothing about the data).
+    """
+    n = len(joint_names_)
+    indep = set(base.independent.tolist())
+    reports, violations = [], []
+    for j in range(n):
+        b = PARAMS_PER_JOINT * j
+        ids = [base.standard_names[b + i] for i in range(10) if b + i in indep]
+        rep, bad = _link_consistency(pi_s[b : b + 10])
+        rep.update(link=link_names_[j], joint=joint_names_[j], identified_parameters=ids, identified=bool(ids))
+        arm = float(pi_s[b + 10])
+        rep["armature"] = arm
+        if b + 10 in indep and arm < 0:
+            bad.append(f"{joint_names_[j]}.armature = {arm:.4g} < 0")
+        for k, f in enumerate(FRICTION_FIELDS):
+            val = float(pi_s[b + 11 + k])
+            rep[f] = val
+            if f in ("fv1", "fc") and b + 11 + k in indep and val < 0:
+                bad.append(f"{joint_names_[j]}.{f} = {val:.4g} < 0")
+        rep["violations"] = bad
+        reports.append(rep)
+        tag = "" if ids else " (link not identified: nominal values + combinations)"
+        violations += [f"{link_names_[j]}/{joint_names_[j]}{tag}: {x}" for x in bad]
+    return reports, violations
+
+
+def _data_regressor(pin_model, base: BaseParameterSet, pd: ProcessedData, data=None):
+    """Rows used (by ``pd.keep``) of the stacked standard regressor and the torque vector."""
+    W = stacked_standard_regressor(pin_model, pd.q, pd.qd, pd.qdd, base.sign_velocity_rad_s,
+                                   sign_qd=None if base.sign_velocity_rad_s > 0 else pd.sign_qd, data=data)
+    rows = pd.keep.reshape(-1)
+    n = pd.q.shape[1]
+    joint_of_row = np.tile(np.arange(n), pd.q.shape[0])
+    return W[rows], pd.tau.reshape(-1)[rows], joint_of_row[rows]
+
+
+def identify(
+    samples: MeasuredSamples | Sequence[MeasuredSamples],
+    pin_model_nominal: pin.Model,
+    *,
+    base: BaseParameterSet | None = None,
+    options: ProcessingOptions | None = None,
+    sign_velocity_rad_s: float = 0.0,
+    rank_tolerance: float | None = None,
+) -> IdentificationResult:
+    """Identify base parameters, armature and friction from one or more measured runs.
+
+    ``pin_model_nominal``: URDF model (inertias used only for the dependent parameters and as the
+    kinematic structure; its armature is ignored and taken as 0 for dependent armature columns).
+    ``sign_velocity_rad_s``: sign smoothing of the friction model used in the regressor and in the
+    identified model (0 = exact sign; slow rows are dropped anyway).
+    """
+    runs = [samples] if isinstance(samples, MeasuredSamples) else list(samples)
+    if not runs:
+        raise ValueError("identify: no samples")
+    n = _check_model(pin_model_nominal)
+    o = ProcessingOptions() if options is None else options
+    if base is None:
+        base = compute_base_parameters(pin_model_nominal, sign_velocity_rad_s=sign_velocity_rad_s,
+                                       rank_tolerance=rank_tolerance)
+    elif base.sign_velocity_rad_s != sign_velocity_rad_s:
+        raise ValueError(f"base set computed with sign_velocity_rad_s={base.sign_velocity_rad_s}, identify called with {sign_velocity_rad_s}")
+    jn, ln = joint_names(pin_model_nominal), link_names(pin_model_nominal)
+    pi_nom = nominal_standard_parameters(pin_model_nominal, armature=np.zeros(n))
+    data = pin_model_nominal.createData()
+    Ws, ys, js = [], [], []
+    ptp = np.zeros(n)
+    vmax = np.zeros(n)
+    for run in runs:
+        if run.q.shape[1] != n:
+            raise ValueError(f"samples have {run.q.shape[1]} joints, model has {n}")
+        pd = process_samples(run, o)
+        W, y, jr = _data_regressor(pin_model_nominal, base, pd, data)
+        Ws.append(W); ys.append(y); js.append(jr)
+        ptp = np.maximum(ptp, pd.ptp_q)
+        vmax = np.maximum(vmax, pd.max_abs_qd)
+    W = np.vstack(Ws); y = np.concatenate(ys); jr = np.concatenate(js)
+    rows_used = np.bincount(jr, minlength=n)
+    W1 = W[:, base.independent]
+    y1 = y - W[:, base.dependent] @ pi_nom[base.dependent]
+    motion = [(jn[j], float(ptp[j]), float(vmax[j]), int(rows_used[j])) for j in range(n)]
+    cond = check_excitation(W1, base, motion)
+    cn = np.linalg.norm(W1, axis=0)
+    cond_scaled = float(np.linalg.cond(W1 / cn))
+
+    # OLS (for π1), then WLS with per-joint σ
+    r = base.rank
+    p1_ols = np.linalg.lstsq(W1, y1, rcond=None)[0]
+    res = y1 - W1 @ p1_ols
+    N = y.size
+    sigma = np.empty(n)
+    for j in range(n):
+        m = jr == j
+        dof = max(rows_used[j] - r * rows_used[j] / N, 1.0)
+        sigma[j] = np.sqrt(np.sum(res[m] ** 2) / dof)
+    sigma = np.where(sigma > 0, sigma, np.finfo(float).tiny)
+    w = 1.0 / sigma[jr]
+    Aw = W1 * w[:, None]
+    p1_wls, *_ = np.linalg.lstsq(Aw, y1 * w, rcond=None)
+    resw = (y1 - W1 @ p1_wls) * w
+    s2 = float(resw @ resw) / max(N - r, 1)
+    _, Rw = np.linalg.qr(Aw)
+    Rinv = sla.solve_triangular(Rw, np.eye(r))
+    std = np.sqrt(s2 * np.sum(Rinv**2, axis=1))
+    ols_b = p1_ols + base.beta @ pi_nom[base.dependent]
+    wls_b = p1_wls + base.beta @ pi_nom[base.dependent]
+
+    def fit_nrmse(p1):
+        e = y1 - W1 @ p1
+        return np.array([nrmse(e[jr == j], y[jr == j]) for j in range(n)])
+
+    pi_s = pi_nom.copy()
+    pi_s[base.independent] = p1_wls
+    reports, violations = check_consistency(pi_s, base, ln, jn)
+    return IdentificationResult(
+        joint_names=jn, link_names=ln, base=base,
+        base_values=wls_b, ols_values=ols_b, wls_values=wls_b, base_std=std,
+        sigma_joint=sigma, fit_nrmse_ols=fit_nrmse(p1_ols), fit_nrmse_wls=fit_nrmse(p1_wls),
+        rows_used=rows_used, condition_number=cond, condition_number_scaled=cond_scaled,
+        standard_parameters=pi_s, pin_model_nominal=pin_model_nominal,
+        sign_velocity_rad_s=float(sign_velocity_rad_s), consistency=reports, violations=violations,
+        options=o,
+    )
+
+
+def predict_torque(model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+    """τ = model.inverse_dynamics for every row of N × n arrays (any object with that method)."""
+    return np.array([model.inverse_dynamics(q[k], qd[k], qdd[k]) for k in range(q.shape[0])])
+
+
+def validate(
+    result: IdentificationResult,
+    samples: MeasuredSamples | Sequence[MeasuredSamples],
+    *,
+    options: ProcessingOptions | None = None,
+    exclude_slow: bool = False,
+    store: bool = True,
+) -> np.ndarray:
+    """Per-joint torque prediction NRMSE = RMS(τ_meas − τ_model) / RMS(τ_meas) on other run(s).
+
+    The runs go through the same filtering/differentiation/decimation as in identification (the
+    model is evaluated at the filtered states and compared with the filtered torque). All rows are
+    used unless ``exclude_slow`` (then the friction-sign-ambiguous rows are dropped as in fitting).
+    """
+    runs = [samples] if isinstance(samples, MeasuredSamples) else list(samples)
+    o = options if options is not None else (result.options or ProcessingOptions())
+    model = result.to_model()
+    errs, refs, masks = [], [], []
+    for run in runs:
+        pd = process_samples(run, o)
+        pred = predict_torque(model, pd.q, pd.qd, pd.qdd)
+        errs.append(pd.tau - pred); refs.append(pd.tau); masks.append(pd.keep if exclude_slow else np.ones_like(pd.keep))
+    e = np.vstack(errs); r = np.vstack(refs); m = np.vstack(masks)
+    out = np.array([nrmse(e[m[:, j], j], r[m[:, j], j]) for j in range(e.shape[1])])
+    if store:
+        result.validation_nrmse = out
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# synthetic measurements (offline tests; the real data come from the emulator through the transport)
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class SensorModel:
+    """What a CiA-402 drive reports, output side, per joint (arrays of length n).
+
+    position: round(q·counts_per_rad + N(0, position_counts_std)) / counts_per_rad
+    velocity: q̇ + N(0, velocity_std)
+    torque:   round(τ / torque_per_permille + N(0, torque_permille_std)) · torque_per_permille
+    ``counts_per_rad`` = encoder counts/motor rev · gear / 2π; ``torque_per_permille`` =
+    rated torque (0x6076, motor side) · gear / 1000.
+    """
+
+    counts_per_rad: np.ndarray
+    torque_per_permille: np.ndarray
+    position_counts_std: float = 0.0
+    velocity_std: float = 0.0
+    torque_permille_std: float = 0.0
+    quantise: bool = True
+
+    @classmethod
+    def ideal(cls, n: int) -> "SensorModel":
+        return cls(np.full(n, np.inf), np.zeros(n), quantise=False)
+
+
+def synthesize_measurements(
+    pin_model_true: pin.Model,
+    friction_true: FrictionModel,
+    trajectory: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]],
+    duration_s: float,
+    rate_hz: float = 1000.0,
+    sensor: SensorModel | None = None,
+    seed: int = 0,
+) -> MeasuredSamples:
+    """Measurements of an arm that follows ``trajectory(t) -> (q, qd, qdd)`` exactly (inverse
+    dynamics: τ = rnea(true model incl. armature) + friction_true(q̇)), through ``sensor``."""
+    n = _check_model(pin_model_true)
+    t = np.arange(int(round(duration_s * rate_hz)) + 1) / rate_hz
+    q, qd, qdd = trajectory(t)
+    data = pin_model_true.createData()
+    tau = np.array([pin.rnea(pin_model_true, data, q[k], qd[k], qdd[k]) + friction_true.torque(qd[k]) for k in range(t.size)])
+    rng = np.random.default_rng(seed)
+    s = SensorModel.ideal(n) if sensor is None else sensor
+    qm, qdm, taum = q.copy(), qd.copy(), tau.copy()
+    if s.quantise or s.position_counts_std > 0:
+        c = s.counts_per_rad
+        counts = q * c + s.position_counts_std * rng.standard_normal(q.shape)
+        qm = (np.round(counts) if s.quantise else counts) / c
+    qdm = qd + s.velocity_std * rng.standard_normal(qd.shape)
+    if s.quantise or s.torque_permille_std > 0:
+        u = s.torque_per_permille
+        pm = tau / u + s.torque_permille_std * rng.standard_normal(tau.shape)
+        taum = (np.round(pm) if s.quantise else pm) * u
+    return MeasuredSamples(t=t, q=qm, qd=qdm, tau=taum)

@@ -1,0 +1,295 @@
+"""The paper's three control laws (eqs. 21, 22, 23). Pure computation: no sockets, clocks or files.
+
+Every law has ``step(q, qd, q_d, qd_d, qdd_d) -> tau`` [N·m, joint side], ``d_hat`` [rad/s²] and
+``reset(q, qd)``. Feedback gains are ACCELERATION gains multiplied by M(q) (control.md P2), e = q_d − q.
+
+    IDC (22):      τ = M(q)(Kp e + Ki ∫e + Kd ė + q̈_d)        + C(q,q̇)q̇ + G(q) + f(q̇)
+    IDC+NDO (23):  τ = M(q)(Kp e + Kd ė + q̈_d − d̂)           + C(q,q̇)q̇ + G(q) + f(q̇)
+    PPC+STDO (21): τ = M(q)(K1/Tp² e + K2/Tp ė + q̈_d − d̂)    + C(q_d,q̇_d)q̇_d + G(q_d) + f(q̇_d)
+
+(21) is printed with M(q)(q̇_d − d̂); the PPC derivation and the units need q̈_d (P1).
+
+Observer input. Each law writes its torque as τ = M(q)·a + n̂ and keeps the acceleration command a.
+With the plant q̈ = M(q)⁻¹(τ − n̂) + d (control.md §2.2) the observer input is
+u_nom = M(q)⁻¹(τ − n̂) = a, evaluated with the M(q) and n̂ of the step that produced τ — so the
+observer subtracts exactly the nominal terms the law added (P5) and d̂ estimates "realised minus
+commanded acceleration". No linear solve is needed. Each step first updates the observer with the
+measured q̇ and the command of ``input_delay_steps`` steps ago, then computes τ.
+
+``input_delay_steps`` (default 1): the torque returned by step k acts on the plant over the period
+that ends at the measurement of step k + input_delay_steps. 1 = the torque sent in the previous
+cycle drove the motion measured now; use 2 if the transport adds one more cycle before the plant
+applies it (and the measurement is not delayed to match). If the caller alters the torque (e.g.
+saturation), it calls ``set_applied_torque(tau_applied)`` right after ``step`` so the observer sees
+the applied torque.
+
+Inputs to ``step`` are numpy float64 arrays of length n (not converted, for speed). Returned τ and
+exposed ``d_hat`` are fresh arrays, never modified afterwards.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+from .model import RigidBodyModel
+from .observers import NonlinearDisturbanceObserver, SuperTwistingObserver
+
+__all__ = ["IdcPid", "IdcNdo", "PpcStdo", "make_law", "LAW_NAMES"]
+
+LAW_NAMES = ("idc", "idc_ndo", "ppc_stdo")
+
+
+# ---------------------------------------------------------------------------------- validation
+def _gain_vector(where: str, value, n: int) -> np.ndarray:
+    """Per-joint positive gain: scalar (broadcast) or sequence of n finite values > 0."""
+    if isinstance(value, (bool, str, bytes)) or value is None:
+        raise ValueError(f"{where} = {value!r} must be a number or a list of {n} numbers")
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where} = {value!r} must be a number or a list of {n} numbers") from None
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    elif arr.ndim != 1:
+        raise ValueError(f"{where} must be a number or a flat list, got shape {arr.shape}")
+    elif arr.size != n:
+        raise ValueError(f"{where} has {arr.size} entries, the arm has {n} joints")
+    if isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value):
+        raise ValueError(f"{where} = {value!r} contains a boolean, expected numbers")
+    for i, v in enumerate(arr):
+        if not (math.isfinite(v) and v > 0.0):
+            idx = f"[{i}]" if np.ndim(value) else ""
+            raise ValueError(f"{where}{idx} = {v} must be finite and > 0")
+    return arr
+
+
+def _positive_scalar(where: str, value) -> float:
+    if isinstance(value, (bool, str, bytes)) or np.ndim(value) != 0:
+        raise ValueError(f"{where} = {value!r} must be a single number")
+    v = float(value)
+    if not (math.isfinite(v) and v > 0.0):
+        raise ValueError(f"{where} = {v} must be finite and > 0")
+    return v
+
+
+def _delay(value) -> int:
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"input_delay_steps = {value!r} must be an integer >= 1")
+    return int(value)
+
+
+# ---------------------------------------------------------------------------------- laws
+class _ObserverLaw:
+    """Bookkeeping shared by the observer-based laws: command history and warm-up."""
+
+    def __init__(self, model: RigidBodyModel, period_s: float, input_delay_steps: int) -> None:
+        self.model = model
+        self.n = model.n
+        self.period_s = _positive_scalar("period_s", period_s)
+        self.input_delay_steps = _delay(input_delay_steps)
+        self._hist = [np.zeros(self.n) for _ in range(self.input_delay_steps)]
+        self._k = 0  # steps since reset
+        self._last_m: np.ndarray | None = None
+        self._last_n: np.ndarray | None = None
+
+    @property
+    def d_hat(self) -> np.ndarray:
+        """Disturbance estimate d̂ [rad/s²] used in the last torque."""
+        return self.observer.d_hat
+
+    def reset(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Forget the observer state and the command history; the next step starts from (q, q̇)."""
+        self.observer.reset(qd)
+        for a in self._hist:
+            a.fill(0.0)
+        self._k = 0
+
+    def _observe(self, qd: np.ndarray) -> np.ndarray:
+        slot = self._k % self.input_delay_steps  # holds the command of step k − delay
+        if self._k >= self.input_delay_steps:
+            return self.observer.update(qd, self._hist[slot])
+        # No torque of ours has reached the plant yet: track the velocity, keep d̂ = 0.
+        self.observer.reset(qd)
+        return self.observer.d_hat
+
+    def _finish(self, m: np.ndarray, a: np.ndarray, n_hat: np.ndarray) -> np.ndarray:
+        self._hist[self._k % self.input_delay_steps] = a
+        self._k += 1
+        self._last_m, self._last_n = m, n_hat
+        tau = m.dot(a)
+        tau += n_hat
+        return tau
+
+    def set_applied_torque(self, tau_applied: np.ndarray) -> None:
+        """Replace the last step's command by the one that corresponds to the torque actually
+        applied (e.g. after saturation): a = M(q)⁻¹(τ_applied − n̂) with that step's M and n̂."""
+        if self._k == 0 or self._last_m is None:
+            raise RuntimeError("set_applied_torque() called before step()")
+        a = np.linalg.solve(self._last_m, np.asarray(tau_applied, dtype=np.float64) - self._last_n)
+        self._hist[(self._k - 1) % self.input_delay_steps] = a
+
+
+class IdcPid:
+    """Inverse-dynamics control with PID, eq. (22).
+
+    Integrator: backward (right-rectangle) Euler, I_k = I_{k−1} + h e_k — the integral includes the
+    current sample (half a sample of phase lead over the exact integral; forward Euler would lag).
+    I = 0 after ``reset``. No anti-windup (the paper has none).
+
+    Args: kp [s⁻²], ki [s⁻³], kd [s⁻¹] per joint (scalars broadcast).
+    """
+
+    def __init__(self, model: RigidBodyModel, period_s: float, kp, ki, kd) -> None:
+        self.model = model
+        self.n = n = model.n
+        self.period_s = _positive_scalar("period_s", period_s)
+        self.kp = _gain_vector("kp", kp, n)
+        self.ki = _gain_vector("ki", ki, n)
+        self.kd = _gain_vector("kd", kd, n)
+        self._integral = np.zeros(n)  # Σ h·e_k  [rad·s]
+        self.d_hat = np.zeros(n)
+
+    @property
+    def integral(self) -> np.ndarray:
+        """∫e dt [rad·s]."""
+        return self._integral
+
+    def reset(self, q: np.ndarray, qd: np.ndarray) -> None:
+        self._integral = np.zeros(self.n)
+
+    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
+        e = q_d - q
+        integ = self.period_s * e
+        integ += self._integral
+        self._integral = integ
+        a = self.kp * e
+        a += self.ki * integ
+        ed = qd_d - qd
+        ed *= self.kd
+        a += ed
+        a += qdd_d
+        tau = self.model.mass_matrix(q).dot(a)
+        tau += self.model.nonlinear_effects(q, qd)
+        return tau
+
+
+class IdcNdo(_ObserverLaw):
+    """Inverse-dynamics control with a first-order NDO, eq. (23), actual-state nominal terms.
+
+    u_nom of the NDO is a = Kp e + Kd ė + q̈_d − d̂ of the earlier step, i.e. M(q)⁻¹(τ − n̂(q, q̇)) with
+    n̂(q, q̇) = C(q,q̇)q̇ + G(q) + f(q̇), the terms this law adds.
+
+    Args: kp [s⁻²], kd [s⁻¹], ld [rad/s] per joint (scalars broadcast).
+    """
+
+    def __init__(self, model: RigidBodyModel, period_s: float, kp, kd, ld, *, input_delay_steps: int = 1) -> None:
+        super().__init__(model, period_s, input_delay_steps)
+        n = self.n
+        self.kp = _gain_vector("kp", kp, n)
+        self.kd = _gain_vector("kd", kd, n)
+        self.observer = NonlinearDisturbanceObserver(n, self.period_s, _gain_vector("ld", ld, n))
+        self.ld = self.observer.ld
+
+    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
+        d_hat = self._observe(qd)
+        a = q_d - q
+        a *= self.kp
+        ed = qd_d - qd
+        ed *= self.kd
+        a += ed
+        a += qdd_d
+        a -= d_hat
+        return self._finish(self.model.mass_matrix(q), a, self.model.nonlinear_effects(q, qd))
+
+
+class PpcStdo(_ObserverLaw):
+    """Composite position predictive control with a super-twisting observer, eqs. (9), (21).
+
+    Feedback K1/Tp² e + K2/Tp ė is the r = 0 receding-horizon optimum (K1 = 10/3, K2 = 5/2 exactly,
+    control.md §1). Feedforward at the DESIRED state (P4): n̂_d = C(q_d,q̇_d)q̇_d + G(q_d) + f(q̇_d);
+    the STDO's u_nom is a = K1/Tp² e + K2/Tp ė + q̈_d − d̂ of the earlier step = M(q)⁻¹(τ − n̂_d) (P5),
+    so d̂ also absorbs C(q,q̇)q̇ + G(q) + f(q̇) − n̂_d.
+
+    Args: k1, k2 (dimensionless, per joint), tp_s [s] (prediction horizon), lipschitz L [rad/s³]
+    per joint (κ1 = 1.5√L, κ2 = 1.1L).
+    """
+
+    def __init__(
+        self, model: RigidBodyModel, period_s: float, k1, k2, tp_s, lipschitz, *, input_delay_steps: int = 1
+    ) -> None:
+        super().__init__(model, period_s, input_delay_steps)
+        n = self.n
+        self.k1 = _gain_vector("k1", k1, n)
+        self.k2 = _gain_vector("k2", k2, n)
+        self.tp_s = _positive_scalar("tp_s", tp_s)
+        _check_tp("tp_s", self.tp_s, self.period_s)
+        self.kq = self.k1 / self.tp_s**2  # s⁻²
+        self.kv = self.k2 / self.tp_s  # s⁻¹
+        self.observer = SuperTwistingObserver(n, self.period_s, _gain_vector("lipschitz", lipschitz, n))
+        self.lipschitz = self.observer.lipschitz
+
+    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
+        d_hat = self._observe(qd)
+        a = q_d - q
+        a *= self.kq
+        ed = qd_d - qd
+        ed *= self.kv
+        a += ed
+        a += qdd_d
+        a -= d_hat
+        return self._finish(self.model.mass_matrix(q), a, self.model.feedforward_desired(q_d, qd_d))
+
+
+# ---------------------------------------------------------------------------------- factory
+_KEYS = {
+    "idc": ("kp", "ki", "kd"),
+    "idc_ndo": ("kp", "kd", "ld"),
+    "ppc_stdo": ("k1", "k2", "tp_s", "lipschitz"),
+}
+_SCALAR_KEYS = {"tp_s"}
+# Tp below 5 periods: the r = 0 PPC loop at the sampling rate loses its margin (spectral radius of the
+# sampled double integrator 0.86 at Tp = 5h with one cycle of extra delay, 1.12 at 3h, 1.42 at 2h).
+_TP_MIN_PERIODS = 5.0
+
+
+def _check_tp(where: str, tp_s: float, period_s: float) -> None:
+    if tp_s < _TP_MIN_PERIODS * period_s:
+        raise ValueError(
+            f"{where} = {tp_s} is below {_TP_MIN_PERIODS:g} control periods ({_TP_MIN_PERIODS * period_s:g} s):"
+            " the sampled PPC loop (gains K1/Tp², K2/Tp) is then close to or past instability"
+        )
+
+
+def make_law(name: str, model: RigidBodyModel, period_s: float, gains: Mapping, *, input_delay_steps: int = 1):
+    """Build a law from its ``[controllers.<name>]`` TOML table.
+
+    Raises ValueError naming the key, the value and the bound for: unknown law, missing or unknown
+    key, wrong number of entries, non-positive or non-finite gain. Scalars of per-joint keys are
+    broadcast to every joint. ``input_delay_steps`` applies to the observer laws (see module doc).
+    """
+    if name not in _KEYS:
+        raise ValueError(f"unknown controller {name!r}; expected one of {', '.join(LAW_NAMES)}")
+    if not isinstance(gains, Mapping):
+        raise ValueError(f"controllers.{name} must be a table of gains, got {type(gains).__name__}")
+    keys = _KEYS[name]
+    missing = [k for k in keys if k not in gains]
+    if missing:
+        raise ValueError(f"controllers.{name} is missing {', '.join(missing)} (needs {', '.join(keys)})")
+    unknown = sorted(set(gains) - set(keys))
+    if unknown:
+        raise ValueError(f"controllers.{name} has unknown key(s) {', '.join(unknown)} (allowed: {', '.join(keys)})")
+    _positive_scalar("period_s", period_s)
+    g = {}
+    for k in keys:
+        where = f"controllers.{name}.{k}"
+        g[k] = _positive_scalar(where, gains[k]) if k in _SCALAR_KEYS else _gain_vector(where, gains[k], model.n)
+    if name == "ppc_stdo":
+        _check_tp(f"controllers.{name}.tp_s", g["tp_s"], float(period_s))
+    if name == "idc":
+        return IdcPid(model, period_s, **g)
+    if name == "idc_ndo":
+        return IdcNdo(model, period_s, **g, input_delay_steps=input_delay_steps)
+    return PpcStdo(model, period_s, **g, input_delay_steps=input_delay_steps)

@@ -1,0 +1,210 @@
+"""The drive emulator: one CiA-402 drive per joint around a PyBullet arm.
+
+Every server (ZeroMQ, EtherCAT) fronts one DriveEmulator, so physics, drive model and state machine
+exist once. Two ways to drive it:
+- lockstep: exchange(rx) applies the outputs, advances the plant one period, returns the inputs;
+- real time: the server calls set_outputs(rx) whenever outputs arrive (zero-order hold) and step()
+  on its own 1 kHz clock, and answers with inputs().
+
+What happens in one period, in order (as in a drive sampling at the SYNC event):
+1. the controlword of each drive is applied to its state machine; the mode is checked;
+2. the target torque enters the transport delay line (delay d cycles: the command received in
+   cycle k acts during cycle k + d);
+3. the motor torque is the delayed target + offset in per mille, saturated at 0x6072, when the drive
+   is in Operation enabled in CST; a quick-stop ramp brakes with a velocity loop; otherwise the
+   brake holds the joint;
+4. the plant steps with motor torque − friction (paper's model (4));
+5. position, velocity and torque actual are sampled, quantised to drive units, noise added.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from transport import cia402, pdo
+from transport.scaling import DriveScaling
+
+from drive_emulator.config import EmulatorConfig
+from drive_emulator.drive import ERROR_COMMUNICATION, ERROR_OVERSPEED, STANDSTILL_RAD_S, Drive
+from drive_emulator.objects import ObjectDictionary
+from drive_emulator.plant import Payload, Plant, PlantConfig
+
+INT32_MODULUS = 2 ** 32
+
+
+class DriveEmulator:
+    def __init__(self, config: EmulatorConfig, initial_q: np.ndarray | None = None):
+        self.config = config
+        self.n_drives = len(config.drives)
+        self.drive_names = config.joint_names
+        self.period_s = config.period_s
+        self.identity = dict(config.identity)
+        self.drives = [Drive(i, d, self.identity) for i, d in enumerate(config.drives)]
+        self.scaling = DriveScaling.from_lists(
+            config.array("rated_torque_mnm"), config.array("gear_ratio"),
+            config.array("encoder_counts_per_rev"), config.array("max_torque_permille"))
+        self.plant = Plant(PlantConfig(
+            urdf_path=str(config.urdf_path), joint_names=config.joint_names,
+            flange_link=config.flange_link, period_s=config.period_s,
+            gravity_mps2=config.gravity_mps2, armature_kgm2=config.array("armature_kgm2"),
+            joint_damping_nms=config.array("joint_damping_nms"), payload=config.payload),
+            initial_q=initial_q)
+        n = self.n_drives
+        self.fv1, self.fv2 = config.array("fv1"), config.array("fv2")
+        self.fc, self.fo = config.array("fc"), config.array("fo")
+        self.stribeck_velocity = config.array("stribeck_velocity_rad_s")
+        self.overspeed_rad_s = config.array("overspeed_factor") * config.array("velocity_limit_rad_s")
+        # Brake: holds up to twice the drive's max torque; quick stop: velocity loop with a gain of
+        # one rated output torque per rad/s, bounded by the max torque.
+        self.brake_torque_nm = 2.0 * self.scaling.max_torque_nm
+        self.quick_stop_gain_nms = config.array("rated_torque_mnm") * 1e-3 * config.array("gear_ratio")
+        self.rng = np.random.default_rng(config.noise.seed)
+        self.noise = config.noise
+
+        self.cycle = 0
+        self.time_s = 0.0
+        self.communication_faults = 0
+        self.rx = pdo.rx_image(n)  # last outputs received
+        self.tx = pdo.tx_image(n)
+        # Outputs arrive as the drive sees them; `delay` extra cycles pass before they act.
+        delay = config.transport_delay_cycles
+        self._delay_line = np.zeros((delay + 1, n), dtype=np.int32)  # target + offset, per mille
+        self._delay_head = 0
+        self.motor_torque_nm = np.zeros(n)  # joint side, after saturation (what the motor makes)
+        self.friction_torque_nm = np.zeros(n)
+        self._add_process_objects()
+        self.counts_per_rad = self.scaling.counts_per_rad
+        self.scaling_nm_per_permille = self.scaling.nm_per_permille
+        self.max_torque_nm = self.scaling.max_torque_nm
+        self._last_controlword = np.zeros(n, dtype=np.uint16)
+        self._last_mode = np.zeros(n, dtype=np.int8)
+        for drive in self.drives:
+            drive.on_change = self._drive_state_changed
+        self._drive_state_changed()  # power-up: Switch on disabled, brakes on
+        self._sample()
+
+    # -- object dictionary -----------------------------------------------------------------------
+    def object_dictionary(self, drive: int) -> ObjectDictionary:
+        return self.drives[drive].od
+
+    def _add_process_objects(self) -> None:
+        for j, drive in enumerate(self.drives):
+            od = drive.od
+            od.add(cia402.TARGET_TORQUE, 0, "target torque", "i16", lambda j=j: int(self.rx["target_torque"][j]))
+            od.add(cia402.TORQUE_OFFSET, 0, "torque offset", "i16", lambda j=j: int(self.rx["torque_offset"][j]))
+            od.add(cia402.POSITION_ACTUAL, 0, "position actual value", "i32", lambda j=j: int(self.tx["position"][j]))
+            od.add(cia402.VELOCITY_ACTUAL, 0, "velocity actual value", "i32", lambda j=j: int(self.tx["velocity"][j]))
+            od.add(cia402.TORQUE_ACTUAL, 0, "torque actual value", "i16", lambda j=j: int(self.tx["torque_actual"][j]))
+
+    # -- cycles ----------------------------------------------------------------------------------
+    def exchange(self, rx: np.ndarray) -> np.ndarray:
+        """Lockstep: outputs in, one period, inputs out (a copy)."""
+        self.set_outputs(rx)
+        self.step()
+        return self.tx.copy()
+
+    def set_outputs(self, rx: np.ndarray) -> None:
+        if rx.dtype != pdo.RXPDO or rx.shape != (self.n_drives,):
+            raise ValueError(f"outputs must be {self.n_drives} RxPDO records, got {rx.dtype} {rx.shape}")
+        self.rx[:] = rx
+
+    def inputs(self) -> np.ndarray:
+        return self.tx.copy()
+
+    def step(self) -> None:
+        rx = self.rx
+        controlword = rx["controlword"]
+        # The state machines only run when a controlword or mode changed, or a drive is mid-way
+        # through a timed transition (fault reaction, quick stop): a steady cycle costs no Python loop.
+        if (self._busy or not np.array_equal(controlword, self._last_controlword)
+                or not np.array_equal(rx["mode"], self._last_mode)):
+            for j, drive in enumerate(self.drives):
+                drive.apply_mode(int(rx["mode"][j]))
+                drive.apply_controlword(int(controlword[j]))
+            self._last_controlword[:] = controlword
+            self._last_mode[:] = rx["mode"]
+            self._drive_state_changed()
+
+        # Transport delay: write this cycle's command, read the one from `delay` cycles ago.
+        line = self._delay_line
+        line[self._delay_head] = rx["target_torque"]
+        line[self._delay_head] += rx["torque_offset"]
+        self._delay_head = (self._delay_head + 1) % len(line)
+        permille = np.minimum(np.maximum(line[self._delay_head], -self._limit_permille), self._limit_permille)
+        torque = permille * self.scaling_nm_per_permille
+        torque *= self._enabled
+
+        qd = self.plant.qd
+        if self._stopping.any():
+            ramp = np.clip(-self.quick_stop_gain_nms * qd, -self.max_torque_nm, self.max_torque_nm)
+            torque = np.where(self._stopping, ramp, torque)
+            for j in np.flatnonzero(self._stopping & (np.abs(qd) < STANDSTILL_RAD_S)):
+                self.drives[j].quick_stop_completed()
+                self._drive_state_changed()
+        self.motor_torque_nm = torque
+
+        sign = np.tanh(qd / self.stribeck_velocity)
+        friction = self.fv1 * qd + self.fv2 * sign * qd * qd + self.fc * sign + self.fo
+        friction *= self._released  # a braked joint does not slide
+        self.friction_torque_nm = friction
+        self.plant.step(torque - friction)
+        self.cycle += 1
+        self.time_s = self.cycle * self.period_s
+
+        if np.any(np.abs(self.plant.qd) > self.overspeed_rad_s):
+            for j in np.flatnonzero(np.abs(self.plant.qd) > self.overspeed_rad_s):
+                self.drives[j].fault(ERROR_OVERSPEED)
+            self._drive_state_changed()
+        self._sample()
+
+    def _drive_state_changed(self) -> None:
+        """Refresh what the cyclic path reads from the drive objects (enable masks, statuswords)."""
+        drives = self.drives
+        self._enabled = np.array([d.torque_enabled for d in drives], dtype=float)
+        self._stopping = np.array([d.stopping for d in drives], dtype=bool)
+        self._released = np.maximum(self._enabled, self._stopping)
+        self._limit_permille = np.array([d.max_torque_permille for d in drives], dtype=np.int32)
+        self._busy = any(d.state == cia402.State.FAULT_REACTION_ACTIVE for d in drives)
+        self.plant.set_brakes(self._released == 0.0, self.brake_torque_nm)
+        self.tx["statusword"] = [d.statusword for d in drives]
+        self.tx["mode_display"] = [d.mode_display for d in drives]
+        self.tx["error_code"] = [d.error_code for d in drives]
+
+    def _sample(self) -> None:
+        tx, noise, n = self.tx, self.noise, self.n_drives
+        counts = self.plant.q * self.counts_per_rad
+        velocity = self.plant.qd * self.counts_per_rad
+        torque_permille = self.motor_torque_nm / self.scaling_nm_per_permille
+        if noise.position_counts_std:
+            counts += self.rng.normal(0.0, noise.position_counts_std, n)
+        if noise.velocity_rad_s_std:
+            velocity += self.rng.normal(0.0, noise.velocity_rad_s_std * self.counts_per_rad, n)
+        if noise.torque_permille_std:
+            torque_permille += self.rng.normal(0.0, noise.torque_permille_std, n)
+        # Position wraps like a 32-bit encoder counter; velocity and torque saturate.
+        tx["position"] = ((np.rint(counts).astype(np.int64) + 2 ** 31) % INT32_MODULUS - 2 ** 31)
+        tx["velocity"] = np.clip(np.rint(velocity), -2 ** 31, 2 ** 31 - 1)
+        tx["torque_actual"] = np.clip(np.rint(torque_permille), -32768, 32767)
+
+    # -- events ----------------------------------------------------------------------------------
+    def communication_lost(self) -> None:
+        """Watchdog expiry: every drive faults, torque goes off and the brakes engage."""
+        self.communication_faults += 1
+        for drive in self.drives:
+            drive.fault(ERROR_COMMUNICATION)
+        self.rx[:] = np.zeros(1, dtype=pdo.RXPDO)  # outputs are invalid until the master writes again
+        self.motor_torque_nm = np.zeros(self.n_drives)
+        self._drive_state_changed()  # the fault reaction engages the brakes now, not next step
+
+    def set_payload(self, mass_kg: float, com_m=None) -> None:
+        payload = Payload(mass_kg=float(mass_kg),
+                          com_m=tuple(com_m) if com_m is not None else self.config.payload.com_m,
+                          radius_m=self.config.payload.radius_m)
+        braked = self.plant.braked.copy()
+        self.plant.set_payload(payload)  # rebuilds the world with brakes released
+        self.config.payload = payload
+        self.plant.set_brakes(braked, self.brake_torque_nm)
+        self._sample()
+
+    def close(self) -> None:
+        self.plant.close()

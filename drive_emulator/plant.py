@@ -1,0 +1,228 @@
+"""The arm: a fixed-base PyBullet multibody stepped at the drive period, torque-controlled.
+
+PyBullet's traps (control.md §4, P9) are handled here: gravity and the time step are set after every
+reset; the default velocity motors are switched off on driven joints; URDF joint damping and link
+damping are zeroed (unless configured); inertias come from the file (URDF_USE_INERTIA_FROM_FILE),
+never from collision shapes; torques are re-sent every step.
+
+Rotor inertia (armature). PyBullet has none, so the plant adds it exactly: each step the joint
+acceleration the arm would have *with* armature, q̈ = ABA_Ia(q, q̇, τ − τ_f), is computed with a
+pinocchio model of the very same URDF text, and PyBullet is given τ − τ_f − Ia∘q̈. PyBullet then
+produces exactly that q̈ (its multibody step is an exact Featherstone step), and still integrates the
+state, enforces joint limits and holds braked joints. This is the same as a rotor of inertia
+Ir = Ia / N² spinning N times faster than its joint, which is what a geared drive is.
+
+The payload is an extra link fixed to the flange (a solid sphere at an offset), written into the
+URDF text the plant loads: PyBullet's changeDynamics cannot move a centre of mass. Changing it at run
+time rebuilds the simulation with the joint state preserved.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+import pybullet as p
+
+from hil.urdf import build_pinocchio_model, movable_joints, sanitized_urdf
+
+
+@dataclass
+class Payload:
+    mass_kg: float = 0.0
+    com_m: tuple[float, float, float] = (0.0, 0.0, 0.05)  # in the flange link's frame
+    radius_m: float = 0.03
+
+    def validate(self) -> None:
+        if not (self.mass_kg >= 0.0 and np.isfinite(self.mass_kg)):
+            raise ValueError(f"payload.mass_kg must be >= 0, got {self.mass_kg}")
+        if self.mass_kg > 100.0:
+            raise ValueError(f"payload.mass_kg = {self.mass_kg} is above the bound 100 kg")
+        if len(self.com_m) != 3 or not all(np.isfinite(self.com_m)):
+            raise ValueError(f"payload.com_m must be 3 finite numbers, got {self.com_m}")
+        if not self.radius_m > 0.0:
+            raise ValueError(f"payload.radius_m must be > 0, got {self.radius_m}")
+
+
+@dataclass
+class PlantConfig:
+    urdf_path: str
+    joint_names: list[str]
+    flange_link: str
+    period_s: float = 0.001
+    gravity_mps2: float = 9.81
+    armature_kgm2: np.ndarray | None = None  # joint side, per driven joint
+    joint_damping_nms: np.ndarray | None = None  # viscous damping PyBullet applies; default 0
+    payload: Payload = field(default_factory=Payload)
+
+
+class Plant:
+    """One PyBullet world holding one arm. Not thread-safe; one per process is the intended use."""
+
+    def __init__(self, config: PlantConfig, initial_q: np.ndarray | None = None):
+        self.config = config
+        self.n = len(config.joint_names)
+        self.armature = (np.zeros(self.n) if config.armature_kgm2 is None
+                         else np.asarray(config.armature_kgm2, dtype=float))
+        self.client = p.connect(p.DIRECT)
+        self._urdf_file = None
+        self._build(np.zeros(self.n) if initial_q is None else np.asarray(initial_q, float),
+                    np.zeros(self.n))
+
+    # -- construction -------------------------------------------------------------------------
+    def _urdf_text(self) -> str:
+        root = ET.fromstring(sanitized_urdf(self.config.urdf_path))
+        # A link without <inertial> gets mass 1 kg and unit inertia from PyBullet's importer (a
+        # "No inertial data for link" warning); pinocchio gives it none. Make it massless for both.
+        for link in root.iter("link"):
+            if link.find("inertial") is None:
+                inertial = ET.SubElement(link, "inertial")
+                ET.SubElement(inertial, "mass", value="0")
+                ET.SubElement(inertial, "inertia", ixx="0", iyy="0", izz="0", ixy="0", ixz="0", iyz="0")
+        payload = self.config.payload
+        payload.validate()
+        if payload.mass_kg > 0.0:
+            inertia = 0.4 * payload.mass_kg * payload.radius_m ** 2  # solid sphere
+            link = ET.SubElement(root, "link", name="hil_payload")
+            inertial = ET.SubElement(link, "inertial")
+            ET.SubElement(inertial, "origin", xyz="0 0 0", rpy="0 0 0")
+            ET.SubElement(inertial, "mass", value=repr(float(payload.mass_kg)))
+            ET.SubElement(inertial, "inertia", ixx=repr(inertia), iyy=repr(inertia), izz=repr(inertia),
+                          ixy="0", ixz="0", iyz="0")
+            joint = ET.SubElement(root, "joint", name="hil_payload_joint", type="fixed")
+            ET.SubElement(joint, "parent", link=self.config.flange_link)
+            ET.SubElement(joint, "child", link="hil_payload")
+            ET.SubElement(joint, "origin", xyz=" ".join(repr(float(c)) for c in payload.com_m), rpy="0 0 0")
+        return ET.tostring(root, encoding="unicode")
+
+    def _build(self, q: np.ndarray, qd: np.ndarray) -> None:
+        text = self._urdf_text()
+        # PyBullet loads from a file; the file sits beside nothing (no meshes are needed).
+        fd, path = tempfile.mkstemp(prefix="hil-plant-", suffix=".urdf")
+        with os.fdopen(fd, "w") as handle:
+            handle.write(text)
+        try:
+            c = self.client
+            p.resetSimulation(physicsClientId=c)
+            p.setGravity(0, 0, -self.config.gravity_mps2, physicsClientId=c)
+            p.setTimeStep(self.config.period_s, physicsClientId=c)
+            self.body = p.loadURDF(path, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                   physicsClientId=c)
+        finally:
+            os.unlink(path)
+
+        names = {}
+        for index in range(p.getNumJoints(self.body, physicsClientId=self.client)):
+            info = p.getJointInfo(self.body, index, physicsClientId=self.client)
+            names[info[1].decode()] = index
+        missing = [j for j in self.config.joint_names if j not in names]
+        if missing:
+            raise ValueError(f"{self.config.urdf_path}: no joint named {missing}")
+        self.joint_indices = [names[j] for j in self.config.joint_names]
+        self.locked_indices = [names[j.name] for j in movable_joints(self.config.urdf_path)
+                               if j.name not in self.config.joint_names]
+
+        c = self.client
+        damping = (np.zeros(self.n) if self.config.joint_damping_nms is None
+                   else np.asarray(self.config.joint_damping_nms, float))
+        for link in range(-1, p.getNumJoints(self.body, physicsClientId=c)):
+            p.changeDynamics(self.body, link, linearDamping=0.0, angularDamping=0.0,
+                             jointDamping=0.0, physicsClientId=c)
+        for j, index in enumerate(self.joint_indices):
+            p.changeDynamics(self.body, index, jointDamping=float(damping[j]), physicsClientId=c)
+            p.resetJointState(self.body, index, float(q[j]), float(qd[j]), physicsClientId=c)
+        # Locked joints (the Panda's fingers): a stiff position motor holds them at 0.
+        for index in self.locked_indices:
+            p.setJointMotorControl2(self.body, index, p.POSITION_CONTROL, targetPosition=0.0,
+                                    force=1000.0, physicsClientId=c)
+        self._brake_force = np.zeros(self.n)
+        self._braked = np.zeros(self.n, dtype=bool)
+        # Default velocity motors off: the drives decide the torque.
+        p.setJointMotorControlArray(self.body, self.joint_indices, p.VELOCITY_CONTROL,
+                                    targetVelocities=[0.0] * self.n, forces=[0.0] * self.n,
+                                    physicsClientId=c)
+
+        # The plant's own pinocchio twin: same URDF text, plus armature, for the armature torque.
+        self.model = pin.buildModelFromXML(text)
+        if self.locked_indices:
+            locked = [self.model.getJointId(j.name) for j in movable_joints(self.config.urdf_path)
+                      if j.name not in self.config.joint_names]
+            self.model = pin.buildReducedModel(self.model, locked, np.zeros(self.model.nq))
+        order = [self.model.getJointId(j) - 1 for j in self.config.joint_names]
+        if order != list(range(self.n)):
+            raise ValueError(f"joint order in {self.config.urdf_path} differs from the drive order "
+                             f"{self.config.joint_names}")
+        self.model.armature[:] = self.armature
+        self.data = self.model.createData()
+        self._q = np.array(q, dtype=float)
+        self._qd = np.array(qd, dtype=float)
+
+    # -- state --------------------------------------------------------------------------------
+    @property
+    def q(self) -> np.ndarray:
+        return self._q
+
+    @property
+    def qd(self) -> np.ndarray:
+        return self._qd
+
+    def read_state(self) -> None:
+        states = p.getJointStates(self.body, self.joint_indices, physicsClientId=self.client)
+        for j, state in enumerate(states):
+            self._q[j] = state[0]
+            self._qd[j] = state[1]
+
+    @property
+    def braked(self) -> np.ndarray:
+        return self._braked
+
+    def set_payload(self, payload: Payload) -> None:
+        payload.validate()
+        self.config.payload = payload
+        self._build(self._q.copy(), self._qd.copy())
+
+    def reset(self, q: np.ndarray, qd: np.ndarray | None = None) -> None:
+        self._build(np.asarray(q, float), np.zeros(self.n) if qd is None else np.asarray(qd, float))
+
+    # -- stepping -----------------------------------------------------------------------------
+    def set_brakes(self, braked: np.ndarray, holding_torque_nm: np.ndarray) -> None:
+        """Engage (velocity motor at 0 with a torque bound, as a spring-applied brake) or release."""
+        braked = np.asarray(braked, dtype=bool)
+        if np.array_equal(braked, self._braked):
+            return
+        self._braked = braked.copy()
+        forces = np.where(braked, holding_torque_nm, 0.0)
+        p.setJointMotorControlArray(self.body, self.joint_indices, p.VELOCITY_CONTROL,
+                                    targetVelocities=[0.0] * self.n, forces=forces.tolist(),
+                                    physicsClientId=self.client)
+
+    def step(self, joint_torque_nm: np.ndarray) -> None:
+        """Advance one period with the given net joint torque (motor torque minus friction).
+
+        Braked joints ignore their torque: the brake's velocity motor holds them.
+        """
+        tau = np.asarray(joint_torque_nm, dtype=float)
+        if self.armature.any():
+            qdd = pin.aba(self.model, self.data, self._q, self._qd, tau)
+            tau = tau - self.armature * qdd
+        if self._braked.any():
+            tau = np.where(self._braked, 0.0, tau)
+        p.setJointMotorControlArray(self.body, self.joint_indices, p.TORQUE_CONTROL,
+                                    forces=tau.tolist(), physicsClientId=self.client)
+        p.stepSimulation(physicsClientId=self.client)
+        self.read_state()
+
+    def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
+        """The plant's inverse dynamics: PyBullet's, plus the armature it emulates (for tests)."""
+        tau = p.calculateInverseDynamics(self.body, list(map(float, q)), list(map(float, qd)),
+                                         list(map(float, qdd)), physicsClientId=self.client)
+        return np.asarray(tau) + self.armature * np.asarray(qdd)
+
+    def close(self) -> None:
+        if self.client is not None:
+            p.disconnect(physicsClientId=self.client)
+            self.client = None

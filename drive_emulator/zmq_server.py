@@ -1,0 +1,195 @@
+"""The emulator's ZeroMQ server: a ROUTER socket answering process data and parameter requests.
+
+Lockstep: each fresh "pdo" message advances the plant one period and is answered with the inputs
+sampled after it. A repeated cycle number is a retransmission and gets the same answer again
+without stepping (idempotent); an older one is refused as stale.
+Real time: the plant steps on the server's own deadline clock (absolute deadlines, missed ticks
+skipped and counted) with a zero-order hold on the latest outputs; each "pdo" message latches its
+outputs and is answered at once with the latest inputs — a late controller has physical consequences.
+In both modes the communication watchdog trips (every drive faults) when no fresh outputs arrive for
+watchdog_timeout_s once cyclic exchange has begun.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+
+import numpy as np
+import zmq
+
+from transport import messages, pdo
+from transport.errors import SdoAbort
+from transport.messages import MessageError
+
+from drive_emulator.emulator import DriveEmulator
+
+log = logging.getLogger("hil.emulator")
+CLOCKS = ("lockstep", "realtime")
+
+
+class ZmqServer:
+    def __init__(self, emulator: DriveEmulator, endpoint: str, clock: str = "lockstep",
+                 context: zmq.Context | None = None):
+        if clock not in CLOCKS:
+            raise ValueError(f"clock = {clock!r}; expected one of {CLOCKS}")
+        if endpoint.startswith("tcp://") and not (endpoint.startswith("tcp://127.") or
+                                                   endpoint.startswith("tcp://localhost")):
+            log.warning("binding %s: reachable beyond this machine", endpoint)
+        self.emulator = emulator
+        self.clock = clock
+        self.endpoint = endpoint
+        self.context = context or zmq.Context.instance()
+        self.socket = self.context.socket(zmq.ROUTER)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.setsockopt(zmq.MAXMSGSIZE, 4 * messages.MAX_MESSAGE_BYTES)
+        self.socket.bind(endpoint)
+        self.n = emulator.n_drives
+        self.last_cycle = -1
+        self.last_reply: bytes | None = None
+        self.last_fresh_s: float | None = None  # None: watchdog not armed
+        self.errors = 0
+        self.skipped_ticks = 0
+        self.stop_requested = False
+        self._last_error_log_s = 0.0
+
+    # -- requests ----------------------------------------------------------------------------------
+    def handle(self, data: bytes, now_s: float) -> bytes:
+        try:
+            message = messages.unpack(data)
+            kind = message["type"]
+            if kind == "pdo":
+                return self._pdo(message, now_s)
+            if kind == "hello":
+                return messages.pack({
+                    "type": "hello", "protocol": messages.PROTOCOL_VERSION, "n_drives": self.n,
+                    "drive_names": self.emulator.drive_names, "period_s": self.emulator.period_s,
+                    "clock": self.clock, "identity": self.emulator.identity})
+            if kind in ("sdo_read", "sdo_write"):
+                return self._sdo(kind, message)
+            if kind == "set_payload":
+                seq = messages.require_int(message, "seq", 0, 2 ** 63)
+                mass = message.get("mass_kg")
+                com = message.get("com_m")
+                if not isinstance(mass, (int, float)) or isinstance(mass, bool):
+                    raise MessageError(f"'mass_kg' must be a number, got {mass!r}")
+                try:
+                    self.emulator.set_payload(float(mass), com)
+                except ValueError as error:
+                    raise MessageError(str(error)) from None
+                return messages.pack({"type": "set_payload", "seq": seq, "ok": True})
+            if kind == "stats":
+                return messages.pack({
+                    "type": "stats", "seq": message.get("seq", 0), "errors": self.errors,
+                    "plant_cycle": self.emulator.cycle, "skipped_ticks": self.skipped_ticks,
+                    "communication_faults": self.emulator.communication_faults,
+                    "pdo_errors": sum(d.pdo_errors for d in self.emulator.drives)})
+            raise MessageError(f"unknown message type {kind!r}; expected one of {messages.CLIENT_TYPES}")
+        except MessageError as error:
+            self.errors += 1
+            if now_s - self._last_error_log_s >= 1.0:  # rate-limited: a flood must not stall the loop
+                log.warning("rejected message (%d so far): %s", self.errors, error)
+                self._last_error_log_s = now_s
+            return messages.pack({"type": "error", "error": str(error)})
+
+    def _pdo(self, message: dict, now_s: float) -> bytes:
+        cycle = messages.require_int(message, "cycle", 0, 2 ** 62)
+        try:
+            rx = pdo.parse_image(messages.require_bytes(message, "rx"), pdo.RXPDO, self.n)
+        except ValueError as error:
+            raise MessageError(str(error)) from None
+        if cycle == self.last_cycle and self.last_reply is not None:
+            return self.last_reply  # retransmission: same answer, no second step
+        if cycle < self.last_cycle:
+            raise MessageError(f"stale cycle {cycle}: the last one was {self.last_cycle}")
+        self.last_cycle = cycle
+        self.last_fresh_s = now_s
+        if self.clock == "lockstep":
+            tx = self.emulator.exchange(rx)
+        else:
+            self.emulator.set_outputs(rx)
+            tx = self.emulator.tx
+        self.last_reply = messages.pack({"type": "pdo", "cycle": cycle, "tx": tx.tobytes(),
+                                         "plant_cycle": self.emulator.cycle})
+        return self.last_reply
+
+    def _sdo(self, kind: str, message: dict) -> bytes:
+        seq = messages.require_int(message, "seq", 0, 2 ** 63)
+        drive = messages.require_int(message, "drive", 0, self.n - 1)
+        index = messages.require_int(message, "index", 0, 0xFFFF)
+        sub = messages.require_int(message, "sub", 0, 0xFF)
+        od = self.emulator.object_dictionary(drive)
+        try:
+            if kind == "sdo_read":
+                return messages.pack({"type": kind, "seq": seq, "ok": True, "value": od.read(index, sub)})
+            value = message.get("value")
+            od.write(index, sub, value)
+            return messages.pack({"type": kind, "seq": seq, "ok": True})
+        except SdoAbort as abort:
+            abort.drive = drive
+            return messages.pack({"type": kind, "seq": seq, "ok": False, "abort": abort.code,
+                                  "error": str(SdoAbort(abort.code, index, sub, drive, abort.detail)),
+                                  "detail": abort.detail})
+
+    # -- loop --------------------------------------------------------------------------------------
+    def _watchdog(self, now_s: float) -> None:
+        if self.last_fresh_s is not None and now_s - self.last_fresh_s > self.emulator.config.watchdog_timeout_s:
+            log.warning("watchdog: no fresh outputs for %.0f ms; every drive faults (0x8130)",
+                        (now_s - self.last_fresh_s) * 1e3)
+            self.emulator.communication_lost()
+            self.last_fresh_s = None  # re-armed by the next fresh outputs
+
+    def _serve_pending(self) -> None:
+        """Answer every request waiting on the socket, without blocking."""
+        while True:
+            try:
+                identity, data = self.socket.recv_multipart(zmq.NOBLOCK)[-2:]
+            except zmq.Again:
+                return
+            except ValueError:
+                self.errors += 1  # a frame without identity: not from a DEALER/REQ
+                continue
+            reply = self.handle(data, time.monotonic())
+            self.socket.send_multipart([identity, reply])
+
+    def serve(self) -> None:
+        """Serve until stop() or SIGINT/SIGTERM (see install_signal_handlers)."""
+        poller = zmq.Poller()
+        poller.register(self.socket, zmq.POLLIN)
+        period_ns = int(round(self.emulator.period_s * 1e9))
+        deadline_ns = time.monotonic_ns() + period_ns
+        while not self.stop_requested:
+            if self.clock == "lockstep":
+                if poller.poll(10):  # ms; the watchdog resolution in lockstep
+                    self._serve_pending()
+                self._watchdog(time.monotonic())
+                continue
+            now_ns = time.monotonic_ns()
+            remaining_ns = deadline_ns - now_ns
+            if remaining_ns > 0:
+                # zmq polls in whole milliseconds: poll coarse, then finish with short sleeps.
+                timeout_ms = remaining_ns // 1_000_000 - 1
+                if poller.poll(timeout_ms if timeout_ms > 0 else 0):
+                    self._serve_pending()
+                elif timeout_ms <= 0:
+                    time.sleep(min(remaining_ns, 50_000) / 1e9)
+                continue
+            missed = (-remaining_ns) // period_ns  # whole periods already over: skipped, not caught up
+            self.skipped_ticks += missed
+            deadline_ns += (missed + 1) * period_ns
+            self.emulator.step()
+            self._watchdog(time.monotonic())
+            self._serve_pending()
+
+    def stop(self) -> None:
+        self.stop_requested = True
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum, frame):
+            self.stop()
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def close(self) -> None:
+        self.socket.close(linger=0)

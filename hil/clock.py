@@ -1,0 +1,117 @@
+"""Absolute-deadline cycle clock for the 1 ms control loop.
+
+Semantics (cyclictest / ros2_control / Vulp, see shared/reference/realtime.md §1, §2.6):
+
+* Deadlines lie on a fixed grid ``t0 + k*period`` with ``t0 = now`` at :meth:`DeadlineClock.start`.
+  The next deadline is always *previous deadline + period*, never *now + period*, so wake-up
+  lateness never accumulates into drift.
+* ``wait()`` sleeps until ``spin_ns`` before the deadline, then busy-spins on ``now_ns()`` up to
+  the deadline (hybrid wait: sleep wake-ups on this VM are 25-100 µs late, the spin tail brings
+  p50 lateness to ~0.2 µs; spin costs ``spin_ns/period`` of a core, keep it short).
+* Overrun: if, when ``wait()`` is called, ``now`` is already past the pending deadline, the missed
+  ticks are skipped and counted (``skipped``/``skipped_total``) and the clock waits for the first
+  grid tick at or after ``now``. Missed ticks are never caught up in a burst.
+* ``lateness_ns = woke_ns - deadline_ns`` (cyclictest definition of latency).
+
+No allocation per call beyond ints/one float for the sleep argument: ``wait()`` returns the same
+:class:`WakeInfo` object each time (overwritten in place; copy fields out if you need them later).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+
+class WakeInfo:
+    """Result of one :meth:`DeadlineClock.wait`; one instance reused for every call."""
+
+    __slots__ = ("deadline_ns", "woke_ns", "lateness_ns", "skipped")
+
+    def __init__(self) -> None:
+        self.deadline_ns: int = 0
+        self.woke_ns: int = 0
+        self.lateness_ns: int = 0
+        self.skipped: int = 0  # ticks skipped before this deadline (0 when on time)
+
+    def __repr__(self) -> str:
+        return (f"WakeInfo(deadline_ns={self.deadline_ns}, woke_ns={self.woke_ns}, "
+                f"lateness_ns={self.lateness_ns}, skipped={self.skipped})")
+
+
+class DeadlineClock:
+    """Periodic clock on an absolute deadline grid with skip-ahead on overrun.
+
+    ``now_ns`` and ``sleep_s`` are injectable so tests can drive a fake time source.
+    """
+
+    __slots__ = ("period_ns", "spin_ns", "_now", "_sleep", "_next", "_info",
+                 "ticks", "skipped_total", "started")
+
+    def __init__(self, period_ns: int,
+                 now_ns: Callable[[], int] = time.monotonic_ns,
+                 sleep_s: Callable[[float], object] = time.sleep,
+                 spin_ns: int = 100_000) -> None:
+        if period_ns <= 0:
+            raise ValueError("period_ns must be > 0")
+        if spin_ns < 0:
+            raise ValueError("spin_ns must be >= 0")
+        self.period_ns = int(period_ns)
+        self.spin_ns = int(spin_ns)
+        self._now = now_ns
+        self._sleep = sleep_s
+        self._next = 0            # pending deadline (ns, same clock as now_ns)
+        self._info = WakeInfo()
+        self.ticks = 0            # deadlines waited for (i.e. wait() calls)
+        self.skipped_total = 0    # grid ticks skipped because of overruns
+        self.started = False
+
+    def start(self) -> int:
+        """Arm the clock: first deadline = now + period. Returns that deadline."""
+        self._next = self._now() + self.period_ns
+        self.ticks = 0
+        self.skipped_total = 0
+        self.started = True
+        return self._next
+
+    @property
+    def next_deadline_ns(self) -> int:
+        """Deadline the next :meth:`wait` will target if no overrun happens."""
+        return self._next
+
+    def remaining_ns(self) -> int:
+        """Time left until the pending deadline (negative = already late)."""
+        return self._next - self._now()
+
+    def wait(self) -> WakeInfo:
+        """Block until the next deadline on the grid; see module docstring for overrun rules."""
+        if not self.started:
+            self.start()
+        now_ns = self._now
+        period = self.period_ns
+        spin = self.spin_ns
+        deadline = self._next
+        now = now_ns()
+        skipped = 0
+        if now > deadline:
+            # Overrun: skip every grid tick already in the past (ceil division), no burst.
+            skipped = (now - deadline + period - 1) // period
+            deadline += skipped * period
+            self.skipped_total += skipped
+        # Sleep to (deadline - spin), then spin. Loop because a sleep may return early
+        # (with spin_ns == 0 we simply sleep again instead of spinning).
+        while True:
+            rem = deadline - now
+            if rem <= 0:
+                break
+            if rem > spin:
+                self._sleep((rem - spin) * 1e-9)
+            now = now_ns()
+        info = self._info
+        info.deadline_ns = deadline
+        info.woke_ns = now
+        info.lateness_ns = now - deadline
+        info.skipped = skipped
+        self._next = deadline + period
+        self.ticks += 1
+        return info

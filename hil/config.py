@@ -1,0 +1,90 @@
+"""Scenario configuration (configs/default.toml): what the controller side reads.
+
+The scenario names the emulator's configuration file but never opens it: that file holds the
+plant's hidden truths and is handed, as a path, to the emulator process only.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from hil.urdf import movable_joints
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
+
+SECTIONS = {"robot", "transport", "cycle", "experiment", "trajectory", "controllers"}
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclass
+class Scenario:
+    path: Path
+    raw: dict
+    urdf_path: Path
+    emulator_path: Path
+    joint_names: list[str]  # driven joints, in order (from the URDF unless [robot].joints lists them)
+
+    def section(self, name: str) -> dict:
+        return self.raw.get(name, {})
+
+    @property
+    def period_s(self) -> float:
+        return float(self.section("cycle").get("period_s", 0.001))
+
+    @property
+    def flange_frame(self) -> str:
+        return str(self.section("robot").get("flange_frame", "flange"))
+
+    def controller_gains(self, name: str) -> dict:
+        gains = self.section("controllers").get(name)
+        if gains is None:
+            raise ConfigError(f"{self.path}: no [controllers.{name}] table; have "
+                              f"{sorted(self.section('controllers'))}")
+        return gains
+
+    def resolve(self, relative: str) -> Path:
+        return (self.path.parent / relative).resolve()
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    try:
+        with open(path, "rb") as handle:
+            raw = tomllib.load(handle)
+    except FileNotFoundError:
+        raise ConfigError(f"config not found: {path}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    unknown = set(raw) - SECTIONS
+    if unknown:
+        raise ConfigError(f"{path}: unknown sections {sorted(unknown)}; known: {sorted(SECTIONS)}")
+    robot = raw.get("robot", {})
+    for key in ("urdf", "emulator"):
+        if key not in robot:
+            raise ConfigError(f"{path}: [robot] needs '{key}'")
+    urdf_path = _resolve_file(path, robot["urdf"], "robot.urdf")
+    emulator_path = _resolve_file(path, robot["emulator"], "robot.emulator")
+    joints = robot.get("joints") or [j.name for j in movable_joints(urdf_path)]
+    period = raw.get("cycle", {}).get("period_s", 0.001)
+    if not isinstance(period, (int, float)) or not 1e-5 <= period <= 0.1:
+        raise ConfigError(f"{path}: cycle.period_s = {period!r} is outside [1e-05, 0.1] s")
+    return Scenario(path=path.resolve(), raw=raw, urdf_path=urdf_path, emulator_path=emulator_path,
+                    joint_names=list(joints))
+
+
+def _resolve_file(config_path: Path, value: str, key: str) -> Path:
+    if str(value).startswith("pybullet_data:"):
+        import pybullet_data
+
+        candidate = Path(pybullet_data.getDataPath()) / str(value).split(":", 1)[1]
+    else:
+        candidate = (config_path.parent / value).resolve()
+    if not candidate.exists():
+        raise ConfigError(f"{config_path}: {key} = {value!r}: {candidate} does not exist")
+    return candidate

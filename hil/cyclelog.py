@@ -1,0 +1,562 @@
+"""Per-cycle log: one fixed-layout numpy record per control cycle, written out of the hot loop.
+
+Hot loop side
+-------------
+``CycleLogWriter.record`` is a preallocated 0-d structured array (dtype :func:`record_dtype`).
+The loop fills it in place (``w.record["q"] = q`` or, cheaper, through the cached views in
+``w.fields``: ``q_view = w.fields["q"]`` once, then ``q_view[:] = q`` every cycle) and calls
+``w.push()``. ``push()`` copies the record into the next slot of a shared-memory ring
+(``multiprocessing.shared_memory``) and publishes the new write index: no file I/O, no msgpack,
+no syscall, no Python object allocated besides small ints. If the ring is full (writer stalled)
+the record is dropped and counted (``w.dropped``), the loop never blocks.
+
+A separate writer *process* (spawned at construction; avoids the GIL contention a writer thread
+causes, realtime.md §4.3) wakes every ``flush_interval_s``, copies everything published since
+its last visit into one chunk and hands it to the OS with a single ``writev`` (no fsync).
+
+Handover cost (``.venv/bin/python -m hil.bench_log``, 20 000 back-to-back pushes, 6 joints,
+505-byte record, this 2-vCPU VM; numbers vary ~±30 % run to run):
+
+* shared-memory ring ``push()``        : mean ~0.35 µs, p50 ~0.3 µs, p99 ~0.6 µs per push
+* ``multiprocessing.Queue.put_nowait(record.tobytes())`` to a writer process:
+  mean ~6 µs, p50 ~3 µs, p99 ~30 µs per push (the queue's feeder thread pickles and
+  writes the pipe inside the loop process, competing for the GIL)
+
+=> the ring is used. (Figures filled in from the run reported with the commit.)
+
+File format (``.cyclelog``, msgpack stream, append-only)
+--------------------------------------------------------
+1. header map ``{"format": "hil-cyclelog", "version": 1, "dtype": [[name, "<f8"(, shape)], ...],
+   "n_joints": n, "metadata": {...}}`` (``dtype`` = ``np.dtype.descr`` as lists);
+2. zero or more chunks, each a msgpack ``bin`` (the writer always emits bin32) holding raw
+   little-endian records back to back (length a multiple of ``itemsize``), one per flush;
+3. on a clean finish, a footer map ``{"end": True, "records": N, "dropped": D,
+   "max_chunk_records": M, "reason": "close" | "parent-exit" | "sigterm" | "fallback"}``.
+
+The record payload is deterministic (same records -> same bytes); chunk boundaries depend on
+flush timing, so whole files are byte-identical only when chunking is too (e.g. all records
+pushed within one flush interval).
+
+Loss on SIGKILL (no fsync; data handed to the OS survives a process kill, not a power cut)
+------------------------------------------------------------------------------------------
+* Loop process killed, writer alive (e.g. ``kill -9 <pid>``): the writer sees its pipe from
+  the parent hit EOF, drains the whole ring and writes the footer (reason "parent-exit"):
+  **0 pushed records lost** (only the record being filled, never pushed).
+* Loop and writer killed together (process group / cgroup / OOM kill): the records pushed
+  since the writer's last completed flush are lost: at most ``flush_interval_s`` + drain
+  latency (writer wake-up + one writev, < 1 ms typical; VM scheduling hiccups of a few ms)
+  -> **≈ 10-15 ms, i.e. ≲ 15 records at 1 kHz with the default 10 ms**. A write torn by the
+  kill leaves a truncated last chunk, which :func:`read_cycle_log` detects and skips
+  (``truncated=True``); its records belong to that same window.
+
+Ordering note: the producer stores the slot, then the write index; the consumer loads the
+index, then the slots. x86-64 (TSO) keeps these in order; on weakly ordered CPUs (ARM) this
+relies on the index store being issued by a later C call than the copy, which is not a formal
+barrier.
+"""
+
+from __future__ import annotations
+
+import mmap
+import multiprocessing as mp
+import os
+import signal
+import time
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import msgpack
+import numpy as np
+
+FORMAT = "hil-cyclelog"
+VERSION = 1
+DEFAULT_CAPACITY = 4096  # slots: 4.1 s at 1 kHz (2 MB for 6 joints)
+
+_F8_JOINT = ("q", "qd", "q_d", "qd_d", "qdd_d", "tau_cmd", "d_hat")
+_PDO_JOINT = (("controlword", "<u2"), ("target_torque", "<i2"), ("statusword", "<u2"),
+              ("position_counts", "<i4"), ("velocity_counts", "<i4"),
+              ("torque_actual", "<i2"), ("error_code", "<u2"))
+_TIMING = ("lateness_ns", "read_ns", "compute_ns", "write_ns", "cycle_ns")
+
+
+def record_dtype(n_joints: int) -> np.dtype:
+    """Packed little-endian structured dtype of one cycle record (505 B for 6 joints)."""
+    if n_joints < 1:
+        raise ValueError("n_joints must be >= 1")
+    n = int(n_joints)
+    fields: list[tuple] = [("t_s", "<f8"), ("cycle", "<i8")]
+    fields += [(k, "<f8", (n,)) for k in _F8_JOINT]
+    fields += [(k, t, (n,)) for k, t in _PDO_JOINT]
+    fields += [(k, "<i8") for k in _TIMING]
+    fields += [("overrun", "u1"), ("skipped", "<i4")]
+    return np.dtype(fields)
+
+
+def _descr_to_lists(dt: np.dtype) -> list[list]:
+    out = []
+    for item in dt.descr:
+        row: list[Any] = [item[0], item[1]]
+        if len(item) > 2:
+            row.append(list(item[2]))
+        out.append(row)
+    return out
+
+
+def _dtype_from_lists(descr: Sequence[Sequence]) -> np.dtype:
+    return np.dtype([(r[0], r[1], tuple(r[2])) if len(r) > 2 else (r[0], r[1]) for r in descr])
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding (shared by the writer process, the fallback path and offline tools)
+
+def encode_header(n_joints: int, metadata: dict | None = None) -> bytes:
+    hdr = {"format": FORMAT, "version": VERSION,
+           "dtype": _descr_to_lists(record_dtype(n_joints)),
+           "n_joints": int(n_joints), "metadata": dict(metadata or {})}
+    return msgpack.packb(hdr, use_bin_type=True)
+
+
+def _bin32_header(nbytes: int) -> bytes:
+    # Always bin32 so the chunk header size is fixed (5 B) and independent of chunk length.
+    return b"\xc6" + nbytes.to_bytes(4, "big")
+
+
+def encode_chunk(records: np.ndarray) -> bytes:
+    raw = np.ascontiguousarray(records).tobytes()
+    return _bin32_header(len(raw)) + raw
+
+
+def encode_footer(records: int, dropped: int, max_chunk_records: int, reason: str) -> bytes:
+    return msgpack.packb({"end": True, "records": int(records), "dropped": int(dropped),
+                          "max_chunk_records": int(max_chunk_records), "reason": reason})
+
+
+def write_cycle_log(path: str | os.PathLike, records: np.ndarray, metadata: dict | None = None,
+                    chunk_records: int = 1000) -> None:
+    """Offline writer (tests, conversions): same format as :class:`CycleLogWriter`."""
+    n_joints = int(records.dtype["q"].shape[0])
+    if records.dtype != record_dtype(n_joints):
+        raise ValueError("records must have record_dtype(n_joints)")
+    with open(path, "wb") as f:
+        f.write(encode_header(n_joints, metadata))
+        for i in range(0, len(records), chunk_records):
+            f.write(encode_chunk(records[i:i + chunk_records]))
+        f.write(encode_footer(len(records), 0, min(chunk_records, len(records)), "close"))
+
+
+def _writev_all(fd: int, parts: list) -> int:
+    """writev handling short writes; returns bytes written."""
+    total = sum(len(p) for p in parts)
+    done = os.writev(fd, parts)
+    while done < total:  # rare: short write; finish the rest piecewise
+        skip = done
+        rest = []
+        for p in parts:
+            if skip >= len(p):
+                skip -= len(p)
+                continue
+            rest.append(memoryview(p)[skip:])
+            skip = 0
+        done += os.writev(fd, rest)
+    return total
+
+
+# ---------------------------------------------------------------------------------------------
+# Shared-memory single-producer / single-consumer ring
+
+# Control block: u64 words; producer- and consumer-written words on separate cache lines.
+_W = 0          # records published by the producer (monotonic count)
+_DROP = 1       # records dropped by the producer (ring full)
+_CLOSING = 2    # producer: 1 = close requested
+_R = 8          # records consumed by the writer (monotonic count)
+_STATE = 9      # writer: 0 starting, 1 running, 2 done
+_FOFF = 10      # writer: file offset after the last complete chunk (for the fallback path)
+_MAXCHUNK = 11  # writer: largest chunk so far (records) = ring high-water mark seen
+_CTL_BYTES = 128
+_ST_RUNNING, _ST_DONE = 1, 2
+
+
+class ShmRing:
+    """SPSC ring of fixed-size records in ``multiprocessing.shared_memory``.
+
+    Producer: :meth:`push` (non-blocking; drops and counts when full).
+    Consumer: :meth:`pending_views` / :meth:`commit`. Indices are monotonic counts, slot =
+    count % capacity; ``count_w - count_r`` is the fill level.
+    """
+
+    def __init__(self, dtype: np.dtype, capacity: int, name: str | None = None,
+                 create: bool = True) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be >= 1")
+        self.dtype = np.dtype(dtype)
+        self.capacity = int(capacity)
+        self.itemsize = self.dtype.itemsize
+        size = _CTL_BYTES + self.capacity * self.itemsize
+        self.shm = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
+        self.name = self.shm.name
+        self._ctl_mv = self.shm.buf[:_CTL_BYTES]
+        self._ctl = self._ctl_mv.cast("Q")      # memoryview: fast int load/store, no numpy scalar
+        self._data_mv = self.shm.buf[_CTL_BYTES:size]
+        self._slots = np.ndarray((self.capacity,), dtype=self.dtype, buffer=self._data_mv)
+        if create:
+            for i in range(_CTL_BYTES // 8):
+                self._ctl[i] = 0
+        # producer-local copies (the producer is the only writer of _W/_DROP)
+        self._w = self._ctl[_W]
+        self._r_seen = self._ctl[_R]
+        self.dropped = self._ctl[_DROP]
+        # consumer-local copy
+        self._r = self._ctl[_R]
+
+    # --- producer ---------------------------------------------------------------------------
+    def push(self, rec: np.ndarray) -> bool:
+        """Copy ``rec`` (0-d array of ``dtype``) into the ring. False (and counted) if full."""
+        w = self._w
+        cap = self.capacity
+        if w - self._r_seen >= cap:
+            self._r_seen = self._ctl[_R]        # only re-read the consumer index when needed
+            if w - self._r_seen >= cap:
+                self.dropped += 1
+                self._ctl[_DROP] = self.dropped
+                return False
+        self._slots[w % cap] = rec               # ~0.1 µs for 505 B (numpy same-dtype copy)
+        w += 1
+        self._w = w
+        self._ctl[_W] = w                        # publish after the copy
+        return True
+
+    @property
+    def pushed(self) -> int:
+        return self._w
+
+    def request_close(self) -> None:
+        self._ctl[_CLOSING] = 1
+
+    # --- consumer ---------------------------------------------------------------------------
+    def pending_views(self) -> tuple[int, list[memoryview]]:
+        """(n, [1-2 memoryviews]) of records published but not yet committed."""
+        w = self._ctl[_W]
+        r = self._r
+        n = w - r
+        if n <= 0:
+            return 0, []
+        cap, sz = self.capacity, self.itemsize
+        i0 = r % cap
+        n1 = min(n, cap - i0)
+        parts = [self._data_mv[i0 * sz:(i0 + n1) * sz]]
+        if n > n1:
+            parts.append(self._data_mv[0:(n - n1) * sz])
+        return n, parts
+
+    def commit(self, n: int) -> None:
+        """Mark ``n`` records consumed (frees their slots for the producer)."""
+        self._r += n
+        self._ctl[_R] = self._r
+
+    def ctl(self, i: int) -> int:
+        return self._ctl[i]
+
+    def set_ctl(self, i: int, v: int) -> None:
+        self._ctl[i] = v
+
+    def close(self, unlink: bool = False) -> None:
+        """Release buffer exports, unmap, optionally unlink the segment."""
+        if self.shm is None:
+            return
+        del self._slots
+        self._ctl.release()
+        self._ctl_mv.release()
+        self._data_mv.release()
+        self.shm.close()
+        if unlink:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass
+        self.shm = None
+
+
+def _drain_to_fd(ring: ShmRing, fd: int, offset: int) -> tuple[int, int]:
+    """Write every pending record as one chunk. Returns (records, new file offset)."""
+    n, parts = ring.pending_views()
+    if n == 0:
+        return 0, offset
+    try:
+        offset += _writev_all(fd, [_bin32_header(n * ring.itemsize), *parts])
+    finally:
+        for p in parts:
+            p.release()
+    ring.commit(n)
+    return n, offset
+
+
+def _writer_main(shm_name: str, path: str, dtype_descr: list, capacity: int,
+                 flush_interval_s: float, conn: Any, parent_pid: int) -> None:
+    """Writer process: drain the ring every flush_interval_s until close or parent exit."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C goes to the loop, which closes us
+    stop = {"sigterm": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("sigterm", True))
+    try:  # never compete with the loop at RT priority (if inherited without RESET_ON_FORK)
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    ring = ShmRing(_dtype_from_lists(dtype_descr), capacity, name=shm_name, create=False)
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    offset = os.fstat(fd).st_size
+    ring.set_ctl(_FOFF, offset)
+    ring.set_ctl(_STATE, _ST_RUNNING)
+    total, max_chunk = 0, 0
+    reason = "close"
+
+    def drain() -> None:
+        nonlocal total, max_chunk, offset
+        n, offset = _drain_to_fd(ring, fd, offset)
+        if n:
+            total += n
+            max_chunk = max(max_chunk, n)
+            ring.set_ctl(_FOFF, offset)
+            ring.set_ctl(_MAXCHUNK, max_chunk)
+
+    try:
+        while True:
+            closing = ring.ctl(_CLOSING)           # read before draining: nothing pushed after
+            drain()
+            if closing:
+                break
+            if stop["sigterm"]:
+                reason = "sigterm"
+            elif os.getppid() != parent_pid:
+                reason = "parent-exit"
+            else:
+                try:
+                    # Sleep one flush interval; returns early on the close byte or on EOF
+                    # (parent died, even by SIGKILL).
+                    if conn.poll(flush_interval_s):
+                        conn.recv_bytes()
+                    continue
+                except (EOFError, OSError):
+                    reason = "parent-exit"
+            drain()                                 # final drain (parent gone / terminating)
+            break
+        os.write(fd, encode_footer(total, ring.ctl(_DROP), max_chunk, reason))
+        ring.set_ctl(_STATE, _ST_DONE)
+    finally:
+        os.close(fd)
+        ring.close(unlink=(reason != "close"))   # parent gone: nobody else will unlink
+
+
+class CycleLogWriter:
+    """Per-cycle logger; see module docstring. Use as a context manager or call close()."""
+
+    def __init__(self, path: str | os.PathLike, n_joints: int, metadata: dict | None = None,
+                 flush_interval_s: float = 0.01, capacity: int = DEFAULT_CAPACITY,
+                 start_timeout_s: float = 30.0) -> None:
+        self.path = str(path)
+        self.n_joints = int(n_joints)
+        self.dtype = record_dtype(self.n_joints)
+        self.flush_interval_s = float(flush_interval_s)
+        self.closed = False
+        self.footer_reason: str | None = None
+        # staging record filled by the loop; persistent views avoid per-cycle view objects
+        self.record: np.ndarray = np.zeros((), dtype=self.dtype)
+        self.fields: dict[str, np.ndarray] = {k: self.record[k] for k in self.dtype.names}
+        with open(self.path, "wb") as f:          # header first, so the file is always valid
+            f.write(encode_header(self.n_joints, metadata))
+        self._ring = ShmRing(self.dtype, capacity)
+        ctx = mp.get_context("spawn")             # no fork: the loop process may have threads
+        rx, self._tx = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(
+            target=_writer_main, name="hil-cyclelog-writer", daemon=False,
+            args=(self._ring.name, self.path, _descr_to_lists(self.dtype), self._ring.capacity,
+                  self.flush_interval_s, rx, os.getpid()))
+        self._proc.start()
+        rx.close()                                # so the writer sees EOF if we die
+        t_end = time.monotonic() + start_timeout_s
+        while self._ring.ctl(_STATE) < _ST_RUNNING:   # surface start-up errors here, not later
+            if not self._proc.is_alive():
+                self._ring.close(unlink=True)
+                raise RuntimeError(f"cycle-log writer failed to start (exit {self._proc.exitcode})")
+            if time.monotonic() > t_end:
+                self._proc.terminate()
+                self._ring.close(unlink=True)
+                raise RuntimeError("cycle-log writer did not start in time")
+            time.sleep(0.002)
+
+    # --- hot loop ---------------------------------------------------------------------------
+    def push(self) -> bool:
+        """Hand the current ``record`` to the writer. Non-blocking; False = dropped (ring full)."""
+        return self._ring.push(self.record)
+
+    @property
+    def dropped(self) -> int:
+        return self._ring.dropped
+
+    @property
+    def pushed(self) -> int:
+        return self._ring.pushed
+
+    @property
+    def capacity(self) -> int:
+        return self._ring.capacity
+
+    # --- outside the loop -------------------------------------------------------------------
+    def writer_alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def backlog(self) -> int:
+        """Records pushed but not yet written (ring fill level)."""
+        return self._ring.pushed - self._ring.ctl(_R)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Drain the ring, write the footer, stop the writer, free the shared memory."""
+        if self.closed:
+            return
+        self.closed = True
+        self._ring.request_close()
+        try:
+            self._tx.send_bytes(b"c")             # wake the writer now
+        except OSError:
+            pass
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(2.0)
+        if self._ring.ctl(_STATE) == _ST_DONE and self._ring.ctl(_R) == self._ring.pushed:
+            self.footer_reason = "close"
+        else:                                     # writer died or left early: finish here
+            self._fallback_drain()
+        self._tx.close()
+        self._ring.close(unlink=True)
+
+    def _fallback_drain(self) -> None:
+        """Writer died: cut any torn chunk/footer and drain what is left from this process."""
+        good = self._ring.ctl(_FOFF)   # end of the last complete chunk (0: writer never ran)
+        with open(self.path, "r+b") as f:
+            if good:
+                f.truncate(good)
+            fd = f.fileno()
+            os.lseek(fd, 0, os.SEEK_END)
+            n, _ = _drain_to_fd(self._ring, fd, good)
+            done = self._ring.ctl(_R)
+            os.write(fd, encode_footer(done, self.dropped, n, "fallback"))
+        self.footer_reason = "fallback"
+
+    def __enter__(self) -> "CycleLogWriter":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Reader
+
+class CycleLog:
+    """A read log: ``.records`` structured array, ``log["q"]`` / ``log.q`` -> (N, n) arrays."""
+
+    def __init__(self, header: dict, records: np.ndarray, truncated: bool,
+                 footer: dict | None, chunks: int) -> None:
+        self.header = header
+        self.metadata: dict = header.get("metadata", {})
+        self.n_joints: int = int(header["n_joints"])
+        self.records = records
+        self.truncated = truncated        # a torn/corrupt trailing chunk was skipped
+        self.footer = footer              # None if the writer never finished (killed)
+        self.chunks = chunks
+
+    @property
+    def complete(self) -> bool:
+        """True if the writer finished cleanly (footer present)."""
+        return self.footer is not None
+
+    @property
+    def dropped(self) -> int | None:
+        return None if self.footer is None else int(self.footer.get("dropped", 0))
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return self.records.dtype.names
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.records[name]
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        recs = self.__dict__.get("records")
+        if recs is not None and name in recs.dtype.names:
+            return recs[name]
+        raise AttributeError(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.records.dtype.names)
+
+
+def _unpack_one(buf: Any, off: int) -> tuple[Any, int] | None:
+    """Unpack one msgpack object at ``off``; None if incomplete (torn)."""
+    size = len(buf)
+    step = 4096
+    while True:
+        end = min(size, off + step)
+        u = msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=max(end - off, 1))
+        u.feed(buf[off:end])
+        try:
+            obj = u.unpack()
+            return obj, off + u.tell()
+        except msgpack.OutOfData:
+            if end >= size:
+                return None
+            step *= 4
+
+
+def read_cycle_log(path: str | os.PathLike) -> CycleLog:
+    """Read a cycle log; a truncated/corrupt tail is skipped and flagged (``truncated``)."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise ValueError(f"{path}: empty file, not a cycle log")
+        mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    try:
+        got = _unpack_one(mm, 0)
+        if got is None or not isinstance(got[0], dict) or got[0].get("format") != FORMAT:
+            raise ValueError(f"{path}: not a {FORMAT} file (bad or torn header)")
+        header, off = got
+        if header.get("version") != VERSION:
+            raise ValueError(f"{path}: unsupported version {header.get('version')}")
+        dt = _dtype_from_lists(header["dtype"])
+        isz = dt.itemsize
+        parts: list[np.ndarray] = []
+        footer: dict | None = None
+        truncated = False
+        while off < size:
+            tag = mm[off]
+            if tag in (0xC4, 0xC5, 0xC6):                  # bin8/16/32 chunk
+                hl = {0xC4: 1, 0xC5: 2, 0xC6: 4}[tag]
+                if off + 1 + hl > size:
+                    truncated = True
+                    break
+                n = int.from_bytes(mm[off + 1:off + 1 + hl], "big")
+                start = off + 1 + hl
+                if start + n > size or n % isz:            # torn write / corrupt length
+                    truncated = True
+                    break
+                if n:
+                    parts.append(np.frombuffer(mm, dtype=dt, count=n // isz, offset=start))
+                off = start + n
+            else:                                          # footer (or unknown object)
+                got = _unpack_one(mm, off)
+                if got is None:
+                    truncated = True
+                    break
+                obj, off = got
+                if isinstance(obj, dict) and obj.get("end"):
+                    footer = obj
+        n_chunks = len(parts)
+        records = np.concatenate(parts) if parts else np.zeros(0, dtype=dt)  # copies out of mmap
+        del parts                                  # release mmap exports before closing it
+    finally:
+        mm.close()
+    return CycleLog(header, records, truncated, footer, n_chunks)

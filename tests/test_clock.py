@@ -1,0 +1,177 @@
+"""DeadlineClock against a fake time source (deterministic, no real sleeping)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from hil.clock import DeadlineClock
+
+P = 1_000_000  # 1 ms
+
+
+class FakeTime:
+    """Fake monotonic clock: sleep_s advances it; each now_ns() read advances it by `step`
+    (models the time a spin iteration takes)."""
+
+    def __init__(self, t0: int = 5_000_000_123, step: int = 0) -> None:
+        self.t = t0
+        self.step = step
+        self.now_calls = 0
+        self.sleeps: list[float] = []
+
+    def now_ns(self) -> int:
+        self.now_calls += 1
+        v = self.t
+        self.t += self.step
+        return v
+
+    def sleep_s(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.t += max(1, round(s * 1e9))
+
+    def work(self, ns: int) -> None:
+        self.t += ns
+
+
+def make(step: int = 0, spin_ns: int = 100_000) -> tuple[FakeTime, DeadlineClock]:
+    ft = FakeTime(step=step)
+    return ft, DeadlineClock(P, now_ns=ft.now_ns, sleep_s=ft.sleep_s, spin_ns=spin_ns)
+
+
+def test_no_drift_over_a_million_ticks() -> None:
+    ft, clk = make(step=30_000)           # 30 µs per clock read: a few spin iterations
+    t0 = ft.t
+    clk.start()
+    rng = np.random.default_rng(0)
+    works = rng.integers(0, 800_000, size=1000).tolist()   # random work < period
+    n = 1_000_000
+    for k in range(n):
+        info = clk.wait()
+        if info.deadline_ns != t0 + (k + 1) * P:      # exact grid, checked every tick
+            pytest.fail(f"tick {k}: deadline {info.deadline_ns} != {t0 + (k + 1) * P}")
+        if not 0 <= info.lateness_ns < 30_000 or info.skipped:
+            pytest.fail(f"tick {k}: lateness {info.lateness_ns} skipped {info.skipped}")
+        ft.work(works[k % 1000])
+    assert clk.ticks == n
+    assert clk.skipped_total == 0
+    assert clk.next_deadline_ns == t0 + (n + 1) * P
+
+
+def test_overrun_skips_and_counts_without_burst() -> None:
+    ft, clk = make()
+    t0 = ft.t
+    clk.start()
+    info = clk.wait()
+    assert (info.deadline_ns, info.skipped) == (t0 + P, 0)
+    # Work takes 2.5 periods: the deadlines at +2P and +3P are missed -> skipped, wait for +4P.
+    deadlines, skips = [], []
+    for _ in range(5):
+        ft.work(int(2.5 * P))
+        info = clk.wait()
+        deadlines.append(info.deadline_ns - t0)
+        skips.append(info.skipped)
+        assert info.woke_ns >= info.deadline_ns
+    assert skips == [2] * 5
+    assert deadlines == [4 * P, 7 * P, 10 * P, 13 * P, 16 * P]   # same grid
+    assert clk.skipped_total == 10
+    # Back to short work: exactly one wake per period, nothing caught up.
+    last = info.deadline_ns
+    woke = []
+    for _ in range(10):
+        ft.work(P // 10)
+        info = clk.wait()
+        assert info.skipped == 0
+        assert info.deadline_ns == last + P
+        last = info.deadline_ns
+        woke.append(info.woke_ns)
+    assert np.all(np.diff(woke) == P)
+    assert clk.skipped_total == 10
+    assert clk.ticks == 16
+
+
+def test_exact_multiple_overrun_lands_on_tick() -> None:
+    ft, clk = make()
+    t0 = ft.t
+    clk.start()
+    clk.wait()                                # woke at t0 + P
+    ft.work(3 * P)                            # now == t0 + 4P exactly: +2P, +3P missed
+    info = clk.wait()
+    assert info.skipped == 2
+    assert info.deadline_ns == t0 + 4 * P
+    assert info.lateness_ns == 0
+    assert len(ft.sleeps) == 1                # the second wait did not sleep
+
+
+def test_slightly_late_call_skips_one() -> None:
+    ft, clk = make()
+    t0 = ft.t
+    clk.start()
+    clk.wait()
+    ft.work(P + 1)                            # 1 ns past the next deadline
+    info = clk.wait()
+    assert info.skipped == 1 and info.deadline_ns == t0 + 3 * P
+
+
+def test_spin_behaviour() -> None:
+    ft, clk = make(step=1_000, spin_ns=100_000)    # 1 µs per clock read
+    t0 = ft.t
+    clk.start()
+    before = ft.now_calls
+    info = clk.wait()
+    # one sleep of (remaining - spin), then ~spin/step reads of the clock
+    assert len(ft.sleeps) == 1
+    assert abs(ft.sleeps[0] - (P - 100_000 - 1_000) * 1e-9) < 2e-9
+    spins = ft.now_calls - before
+    assert 95 <= spins <= 105
+    assert info.deadline_ns == t0 + P and 0 <= info.lateness_ns < 1_000
+    # Called inside the spin window: no sleep at all, pure spin.
+    ft.work(P - 50_000 - (ft.t - info.deadline_ns))   # 50 µs before the next deadline
+    n_sleeps = len(ft.sleeps)
+    info = clk.wait()
+    assert len(ft.sleeps) == n_sleeps
+    assert info.deadline_ns == t0 + 2 * P
+
+
+def test_spin_zero_only_sleeps() -> None:
+    ft, clk = make(step=0, spin_ns=0)
+    t0 = ft.t
+    clk.start()
+    before = ft.now_calls
+    info = clk.wait()
+    assert ft.now_calls - before == 2         # one read before, one after the sleep
+    assert ft.sleeps == [pytest.approx(P * 1e-9)]
+    assert info.deadline_ns == t0 + P and info.lateness_ns == 0
+
+
+def test_early_wake_sleeps_again() -> None:
+    ft = FakeTime()
+
+    def short_sleep(s: float) -> None:        # a sleep that returns at half the time asked
+        ft.t += max(1, round(s * 1e9 / 2))
+
+    clk = DeadlineClock(P, now_ns=ft.now_ns, sleep_s=short_sleep, spin_ns=0)
+    clk.start()
+    info = clk.wait()
+    assert info.lateness_ns >= 0
+
+
+def test_wake_info_is_reused_and_auto_start() -> None:
+    ft, clk = make()
+    a = clk.wait()                            # auto-start
+    b = clk.wait()
+    assert a is b
+    assert clk.ticks == 2
+
+
+def test_real_clock_smoke() -> None:
+    clk = DeadlineClock(2_000_000, spin_ns=200_000)
+    first = clk.start()
+    for _ in range(20):
+        info = clk.wait()
+        assert (info.deadline_ns - first) % 2_000_000 == 0     # on the grid, even if skipped
+        assert info.woke_ns >= info.deadline_ns
+    assert clk.ticks == 20
+    assert time.monotonic_ns() >= first + 19 * 2_000_000

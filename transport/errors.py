@@ -1,0 +1,68 @@
+"""Errors that carry the protocol datum and say what to do."""
+
+from __future__ import annotations
+
+# CiA 301 SDO abort codes (the ones SOEM names, ethercat.md §2.8).
+SDO_ABORT_CODES = {
+    0x05030000: "toggle bit not alternated",
+    0x05040000: "SDO protocol timed out",
+    0x05040001: "client/server command specifier not valid or unknown",
+    0x06010000: "unsupported access to an object",
+    0x06010001: "attempt to read a write-only object",
+    0x06010002: "attempt to write a read-only object",
+    0x06010004: "complete access not supported",
+    0x06020000: "object does not exist in the object dictionary",
+    0x06040041: "object cannot be mapped to the PDO",
+    0x06040042: "number and length of objects to be mapped would exceed PDO length",
+    0x06070010: "data type does not match, length of service parameter does not match",
+    0x06070012: "data type does not match, length of service parameter too high",
+    0x06070013: "data type does not match, length of service parameter too low",
+    0x06090011: "subindex does not exist",
+    0x06090030: "value range of parameter exceeded",
+    0x06090031: "value of parameter written too high",
+    0x06090032: "value of parameter written too low",
+    0x08000000: "general error",
+    0x08000020: "data cannot be transferred or stored to the application",
+    0x08000022: "data cannot be transferred or stored because of the present device state",
+}
+ABORT_OBJECT_MISSING = 0x06020000
+ABORT_SUBINDEX_MISSING = 0x06090011
+ABORT_READ_ONLY = 0x06010002
+ABORT_VALUE_RANGE = 0x06090030
+ABORT_TOO_HIGH = 0x06090031
+ABORT_TOO_LOW = 0x06090032
+ABORT_DEVICE_STATE = 0x08000022
+ABORT_LENGTH = 0x06070010
+
+
+class SdoAbort(Exception):
+    """An SDO (parameter) access refused by a drive, with its CiA 301 abort code."""
+
+    def __init__(self, code: int, index: int, subindex: int, drive: int | None = None,
+                 detail: str = ""):
+        self.code, self.index, self.subindex, self.drive, self.detail = code, index, subindex, drive, detail
+        where = f"drive {drive} " if drive is not None else ""
+        text = SDO_ABORT_CODES.get(code, "unknown abort code")
+        extra = f": {detail}" if detail else ""
+        super().__init__(
+            f"{where}object 0x{index:04X}:{subindex:02X}: SDO abort 0x{code:08X} ({text}){extra}")
+
+
+class LinkError(Exception):
+    """The link to the drives failed (timeout, malformed reply, working counter mismatch)."""
+
+
+class DriveFault(Exception):
+    """A drive is in Fault or refused a state change; carries statusword and 0x603F error code."""
+
+    def __init__(self, message: str, drive: int | None = None, statusword: int | None = None,
+                 error_code: int | None = None):
+        self.drive, self.statusword, self.error_code = drive, statusword, error_code
+        parts = [message]
+        if drive is not None:
+            parts.append(f"drive {drive}")
+        if statusword is not None:
+            parts.append(f"statusword 0x{statusword:04X}")
+        if error_code is not None:
+            parts.append(f"error code 0x{error_code:04X}")
+        super().__init__(", ".join(parts))

@@ -1,0 +1,29 @@
+"""The one interface every link to the drives offers, so the cyclic executive does not know which
+it drives: ZeroMQ to the emulator (transport/zmq_link.py) or pysoem to an EtherCAT bus
+(transport/ethercat_link.py, real drives or emulated ESCs on a veth pair)."""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class Link(Protocol):
+    n_drives: int
+    drive_names: list[str]
+
+    def open(self) -> None:
+        """Connect and bring the bus to cyclic operation (EtherCAT: up to OP)."""
+
+    def read_parameter(self, drive: int, index: int, subindex: int = 0) -> int:
+        """Acyclic (SDO) read; raises transport.errors.SdoAbort with the drive's abort code."""
+
+    def write_parameter(self, drive: int, index: int, subindex: int, value: int) -> None:
+        """Acyclic (SDO) write; raises SdoAbort."""
+
+    def exchange(self, rx: np.ndarray) -> np.ndarray:
+        """One cycle: send n RxPDO records, return n TxPDO records; raises LinkError."""
+
+    def close(self) -> None:
+        """Leave the bus in a safe state (EtherCAT: INIT) and release it."""

@@ -1,0 +1,94 @@
+"""The controller's link to the drive emulator over ZeroMQ (DEALER) + msgpack.
+
+DEALER rather than REQ: a request that times out does not wedge the socket, and every reply carries
+the cycle number (or sequence number) of its request, so a late reply is recognised and dropped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import zmq
+
+from transport import messages, pdo
+from transport.errors import LinkError, SdoAbort
+
+
+class ZmqLink:
+    def __init__(self, endpoint: str, timeout_s: float = 2.0, context: zmq.Context | None = None):
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self.endpoint = endpoint
+        self.timeout_ms = int(timeout_s * 1000)
+        self.context = context or zmq.Context.instance()
+        self.socket = None
+        self.cycle = 0
+        self.seq = 0
+        self.n_drives = 0
+        self.drive_names: list[str] = []
+        self.info: dict = {}
+        self.stale_replies = 0
+
+    def open(self) -> None:
+        self.socket = self.context.socket(zmq.DEALER)
+        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.connect(self.endpoint)
+        self.info = self._request({"type": "hello"}, lambda reply: reply.get("type") == "hello")
+        if self.info.get("protocol") != messages.PROTOCOL_VERSION:
+            raise LinkError(f"{self.endpoint}: emulator speaks protocol {self.info.get('protocol')}, "
+                            f"this link {messages.PROTOCOL_VERSION}; update one side")
+        self.n_drives = int(self.info["n_drives"])
+        self.drive_names = list(self.info["drive_names"])
+        self.cycle = 0
+
+    def _request(self, message: dict, matches) -> dict:
+        if self.socket is None:
+            raise LinkError("link is not open: call open() first")
+        self.socket.send(messages.pack(message))
+        remaining_ms = self.timeout_ms
+        while True:
+            if not self.socket.poll(remaining_ms):
+                raise LinkError(f"{self.endpoint}: no answer to {message['type']} within "
+                                f"{self.timeout_ms} ms; is the emulator running (hil emulate)?")
+            reply = messages.unpack(self.socket.recv())
+            if reply.get("type") == "error":
+                raise LinkError(f"{self.endpoint}: emulator refused {message['type']}: {reply.get('error')}")
+            if matches(reply):
+                return reply
+            self.stale_replies += 1  # an answer to an earlier request that had timed out
+            remaining_ms = max(1, remaining_ms // 2)
+
+    def _sdo(self, message: dict) -> dict:
+        self.seq += 1
+        message["seq"] = seq = self.seq
+        reply = self._request(message, lambda r: r.get("type") == message["type"] and r.get("seq") == seq)
+        if not reply.get("ok"):
+            raise SdoAbort(int(reply.get("abort", 0x08000000)), message["index"], message["sub"],
+                           message["drive"], detail=str(reply.get("detail", "")))
+        return reply
+
+    def read_parameter(self, drive: int, index: int, subindex: int = 0):
+        return self._sdo({"type": "sdo_read", "drive": drive, "index": index, "sub": subindex})["value"]
+
+    def write_parameter(self, drive: int, index: int, subindex: int, value: int) -> None:
+        self._sdo({"type": "sdo_write", "drive": drive, "index": index, "sub": subindex, "value": int(value)})
+
+    def exchange(self, rx: np.ndarray) -> np.ndarray:
+        self.cycle += 1
+        cycle = self.cycle
+        reply = self._request({"type": "pdo", "cycle": cycle, "rx": rx.tobytes()},
+                              lambda r: r.get("type") == "pdo" and r.get("cycle") == cycle)
+        try:
+            return pdo.parse_image(reply["tx"], pdo.TXPDO, self.n_drives)
+        except (KeyError, ValueError) as error:
+            raise LinkError(f"{self.endpoint}: malformed process data reply: {error}") from None
+
+    def emulator_request(self, message: dict) -> dict:
+        """Emulator-only requests (set_payload, stats): not part of a drive's interface."""
+        self.seq += 1
+        message["seq"] = seq = self.seq
+        return self._request(message, lambda r: r.get("type") == message["type"] and r.get("seq") == seq)
+
+    def close(self) -> None:
+        if self.socket is not None:
+            self.socket.close(linger=0)
+            self.socket = None
