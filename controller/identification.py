@@ -21,22 +21,25 @@ span of the already chosen ones exceeds the same tolerance (an unpivoted QR in t
 count must equal the pivoted-QR rank. With W = [W1 W2] (independent, dependent) and W2 = W1·β
 (β = R1⁻¹R2 from the QR of [W1 W2]), τ = W1·(π1 + β·π2): base parameter i is π1_i + Σ_k β_ik·π2_k.
 
-Rank tolerance. Entries of the normalised matrix are O(1) and computed in double precision by
-pinocchio's recursions, so exact (structural) dependencies show up at ~1e-15. The textbook
-numerical-rank threshold is max(m, n)·eps·|R11| (≈ 1e-12 here); we use a relative tolerance of
-``DEFAULT_RANK_TOLERANCE`` = 1e-4 instead, i.e. a column whose component outside the span of the
-others is below 1e-4 of its norm counts as dependent. Justification: the URDF's kinematic data are
-given to 4-5 significant digits (lengths to 0.1 mm on ~0.3 m, angles as 1.5708 = π/2 − 3.7e-6), so
-dependencies that hold only up to ~1e-5 are artefacts of that rounding, not information. For
-arm6 the spectrum of pivots has exactly one such entry: with tol = max(m, n)·eps·|R11|·1e3 the rank
-is 65, the extra direction being joint2.armature − link2.Izz, separable only through the 3.7e-6 rad
-deviation of joint 2's axis from perpendicular to joint 1 (pivot 4.8e-6; identifying it from data
-with 2 ‰ torque noise gives ±tens of kg·m²). With 1e-4 the rank is 64 and every remaining pivot is
-> 0.3, so the choice is not marginal (see ``BaseParameterSet.pivots``). Pass ``rank_tolerance`` to
-override. Because near-dependent (not exactly dependent) columns can be grouped this way,
-estimation fits π1 with the dependent parameters fixed at their nominal values (τ − W2·π2_nom =
-W1·π1); the identified model is then EXACTLY Y_s·π_s with π_s = (π1, π2_nom), and equals
-Y_b·β_b (β_b = π1 + β·π2_nom) up to the near-dependency residual (< 1e-6 relative for arm6).
+Rank tolerance. Columns are normalised to unit norm, so |R11| = 1 and the entries are O(1),
+computed in double precision by pinocchio's recursions: exact (structural) dependencies show up at
+~1e-15. The rank threshold is tol = max(m, n)·eps·|R11|·1e3 (≈ 4e-10 for 300 samples × 6 joints):
+the textbook numerical-rank bound max(m, n)·eps·|R11| (as numpy.linalg.matrix_rank) with a factor
+1e3 for the round-off accumulated in the recursive regressor; it stays > 5 orders of magnitude away
+from both sides of the pivot spectrum (exact dependencies ≤ 2e-15, weakest real pivot 4.9e-6 for
+arm6, see ``BaseParameterSet.pivots``), so the rank does not depend on its exact value.
+
+Weak base parameters. The arm6 URDF writes its right angles as rpy 1.5708 = π/2 − 3.7e-6 rad, so
+some groupings that hold exactly for perpendicular axes hold only up to ~4e-6: the numerical rank is
+65 (and Y_b·β_b is exact with 65), but one base column (link2.Izz against joint2.armature, which
+are separable only through that 3.7e-6 rad tilt of joint 2's axis) has a residual of 4.9e-6 of its
+norm after projecting out the preceding ones. No measurement can resolve it (with 2 ‰ torque noise
+its estimate would be ±tens of kg·m²), so base parameters whose preference-ordered pivot is below
+``weak_tolerance`` (default 1e-4, the relative precision of the URDF's 4-5 digit kinematic data)
+are flagged ``weak``: they are NOT estimated but fixed at their nominal value (from the URDF, armature
+0), and the neighbouring parameter absorbs the difference (joint2.armature then carries
+Ia2 + ΔIzz2, as joint1.armature carries link1.Izz by exact grouping). The identified model remains
+exactly τ = Y_b·β_b. Set ``weak_tolerance=0`` to estimate all of them.
 
 Measured data (:func:`process_samples`), as practice has it (control.md §3.4): t, q (encoder,
 quantised), optionally q̇ (drive velocity), τ (per-mille torque: quantised, noisy) at 1 kHz →
@@ -46,7 +49,7 @@ is the anti-alias filter) → per joint, drop the rows (samples of THAT joint's 
 friction of joint j only enters row j) where |q̇_j| < threshold or q̇_j changes sign within a guard
 time (the sign of q̇ is ambiguous there and the filtered τ smears the Coulomb step; P10).
 
-Estimation (:func:`identify`): OLS, then WLS with per-joint weights 1/σ_j, σ_j² = ‖ρ_j‖²/(N_j − r·N_j/N)
+Estimation (:func:`identify`): on the non-weak base columns, OLS, then WLS with per-joint weights 1/σ_j, σ_j² = ‖ρ_j‖²/(N_j − r·N_j/N)
 from the OLS residuals ρ_j (Gautier & Poignet 2001); parameter standard deviations from
 σ²(WᵀW)⁻¹ of the weighted problem. Excitations that leave the base regressor rank-deficient are
 refused (ValueError naming joints/parameters). Consistency (:func:`check_consistency`):
@@ -71,7 +74,9 @@ __all__ = [
     "INERTIAL_FIELDS",
     "FRICTION_FIELDS",
     "PARAMS_PER_JOINT",
-    "DEFAULT_RANK_TOLERANCE",
+    "RANK_TOLERANCE_FACTOR",
+    "DEFAULT_WEAK_TOLERANCE",
+    "single_threaded_blas",
     "joint_names",
     "link_names",
     "standard_parameter_names",
@@ -98,11 +103,62 @@ __all__ = [
 INERTIAL_FIELDS = ("m", "mcx", "mcy", "mcz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")  # pinocchio order
 FRICTION_FIELDS = ("fv1", "fv2", "fc", "fo")
 PARAMS_PER_JOINT = len(INERTIAL_FIELDS) + 1 + len(FRICTION_FIELDS)  # 15, paper §3.1
-DEFAULT_RANK_TOLERANCE = 1e-4  # relative, on unit-norm columns; see module docstring
+RANK_TOLERANCE_FACTOR = 1e3  # tol = max(m, n)·eps·|R11|·1e3 on unit-norm columns; see module docstring
+DEFAULT_WEAK_TOLERANCE = 1e-4  # relative pivot below which a base parameter is fixed at nominal
 # Preference for which parameter of a dependent group is kept as the independent one (friction and
 # armature first: they are unknown a priori; then inertia terms before first moments and masses, so
 # that a child's mass/first moments are grouped into the parent's inertia as in Khalil's rules).
 _INERTIAL_PREFERENCE = ("Izz", "Ixx", "Iyy", "Ixy", "Ixz", "Iyz", "mcx", "mcy", "mcz", "m")
+
+
+# ----------------------------------------------------------------------------------------------
+# BLAS threads: on a loaded 2-core machine multi-threaded OpenBLAS makes a 1800 × 90 QR 50× slower
+# (0.3 s instead of 6 ms, measured here); identification/excitation work runs single-threaded.
+# ----------------------------------------------------------------------------------------------
+def _openblas_handles() -> list:
+    import ctypes
+
+    out = []
+    try:
+        with open("/proc/self/maps") as f:
+            libs = {line.split()[-1] for line in f if "openblas" in line and line.rstrip().endswith(".so")}
+    except OSError:
+        return out
+    for lib in sorted(libs):
+        try:
+            h = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for set_name, get_name in (("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+                                   ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+                                   ("openblas_set_num_threads", "openblas_get_num_threads")):
+            if hasattr(h, set_name) and hasattr(h, get_name):
+                out.append((getattr(h, set_name), getattr(h, get_name)))
+                break
+    return out
+
+
+class single_threaded_blas:
+    """Context manager: OpenBLAS (numpy's and scipy's) limited to one thread, restored on exit.
+    Best effort: does nothing if the libraries cannot be found."""
+
+    def __enter__(self):
+        self._saved = []
+        for set_, get_ in _openblas_handles():
+            try:
+                self._saved.append((set_, int(get_())))
+                set_(1)
+            except Exception:  # pragma: no cover - exotic builds
+                pass
+        return self
+
+    def __exit__(self, *exc):
+        for set_, n in self._saved:
+            try:
+                set_(n)
+            except Exception:  # pragma: no cover
+                pass
+        return False
 
 
 # ----------------------------------------------------------------------------------------------
@@ -219,10 +275,13 @@ def stacked_standard_regressor(
     if q.shape != (N, n) or qd.shape != (N, n) or qdd.shape != (N, n):
         raise ValueError(f"q, qd, qdd must be N × {n}; got {q.shape}, {qd.shape}, {qdd.shape}")
     data = pin_model.createData() if data is None else data
+    yp = np.empty((N, n, 10 * n))
+    reg = pin.computeJointTorqueRegressor
+    for k in range(N):
+        yp[k] = reg(pin_model, data, q[k], qd[k], qdd[k])
     W = np.zeros((N, n, PARAMS_PER_JOINT * n))
     inert = np.array([PARAMS_PER_JOINT * j + i for j in range(n) for i in range(10)])
-    for k in range(N):
-        W[k][:, inert] = pin.computeJointTorqueRegressor(pin_model, data, q[k], qd[k], qdd[k])
+    W[:, :, inert] = yp
     s = _sign(qd, sign_velocity_rad_s) if sign_qd is None else np.asarray(sign_qd, dtype=float)
     j = np.arange(n)
     b = PARAMS_PER_JOINT * j
@@ -246,17 +305,23 @@ def _fmt_coef(c: float) -> str:
 class BaseParameterSet:
     """Structural base parameter set of a model (Gautier's numerical method).
 
-    ``independent[i]`` is the standard column kept for base parameter i; base value
-    β_b = π_s[independent] + beta @ π_s[dependent]; base regressor = Y_s[:, independent].
-    ``unidentifiable`` lists standard parameters with an identically zero column (no effect at all).
+    ``independent[i]`` is the standard column kept for base parameter i (base parameters are in
+    standard order); base value β_b = π_s[independent] + beta @ π_s[dependent]; base regressor =
+    Y_s[:, independent]. ``unidentifiable`` lists standard parameters whose column is identically
+    zero (no effect at all). ``residuals[i]`` is the relative norm of column ``independent[i]``
+    outside the span of the columns chosen before it (preference order); ``weak[i]`` marks
+    residuals below ``weak_tolerance`` (fixed at nominal in estimation, module docstring).
     """
 
     standard_names: list[str]
     independent: np.ndarray
     dependent: np.ndarray
     beta: np.ndarray  # r × (s − r)
-    tolerance: float
+    tolerance: float  # relative rank tolerance used
     pivots: np.ndarray  # |R_ii| of the pivoted QR of the normalised stacked regressor (descending)
+    residuals: np.ndarray  # per base parameter, preference-ordered pivot
+    weak: np.ndarray  # bool per base parameter
+    weak_tolerance: float
     unidentifiable: list[str]
     sign_velocity_rad_s: float = 0.0
     n_joints: int = 0
@@ -268,6 +333,11 @@ class BaseParameterSet:
     @property
     def base_parameter_count(self) -> int:
         return self.rank
+
+    @property
+    def estimated(self) -> np.ndarray:
+        """Indices (into the base parameters) that are estimated from data (not weak)."""
+        return np.flatnonzero(~self.weak)
 
     @property
     def names(self) -> list[str]:
@@ -283,14 +353,14 @@ class BaseParameterSet:
         return out
 
     def combination_string(self, i: int) -> str:
-        """E.g. "link2.Izz + 0.0831*link3.m - 1*link3.Iyy"."""
+        """E.g. "link2.Ixx - link2.Iyy + 0.078078*link3.m"."""
         parts = []
         for k, (name, c) in enumerate(self.combination(i).items()):
             if k == 0:
                 parts.append(name)
-            elif c == 1.0:
+            elif abs(c - 1.0) < 1e-9:
                 parts.append(f"+ {name}")
-            elif c == -1.0:
+            elif abs(c + 1.0) < 1e-9:
                 parts.append(f"- {name}")
             else:
                 parts.append(f"{'+' if c > 0 else '-'} {_fmt_coef(abs(c))}*{name}")
@@ -309,14 +379,11 @@ class BaseParameterSet:
         pi[self.independent] = np.asarray(beta_b, dtype=float) - self.beta @ pi[self.dependent]
         return pi
 
-    def parameters_of_joint(self, j: int) -> list[int]:
-        """Base-parameter indices whose combination involves joint j's 15 standard parameters."""
-        lo, hi = PARAMS_PER_JOINT * j, PARAMS_PER_JOINT * (j + 1)
-        out = []
-        for i in range(self.rank):
-            if lo <= self.independent[i] < hi or np.any(self.beta[i][(self.dependent >= lo) & (self.dependent < hi)]):
-                out.append(i)
-        return out
+
+def _random_states(n: int, n_samples: int, seed: int):
+    rng = np.random.default_rng(seed)
+    return (rng.uniform(-np.pi, np.pi, (n_samples, n)), rng.normal(size=(n_samples, n)),
+            rng.normal(size=(n_samples, n)))
 
 
 def compute_base_parameters(
@@ -325,31 +392,32 @@ def compute_base_parameters(
     seed: int = 0,
     sign_velocity_rad_s: float = 0.0,
     rank_tolerance: float | None = None,
+    weak_tolerance: float = DEFAULT_WEAK_TOLERANCE,
 ) -> BaseParameterSet:
     """Base parameter set from a regressor stacked over ``n_samples`` random states.
 
     q ~ U(−π, π) (structure does not depend on joint limits), q̇, q̈ ~ N(0, 1); exact sign unless
-    ``sign_velocity_rad_s`` > 0. ``rank_tolerance`` is relative to unit-norm columns (module
-    docstring; default ``DEFAULT_RANK_TOLERANCE``).
+    ``sign_velocity_rad_s`` > 0. ``rank_tolerance`` (relative to unit-norm columns) defaults to
+    max(m, n)·eps·1e3 (module docstring).
     """
     n = _check_model(pin_model)
-    rng = np.random.default_rng(seed)
-    Q = rng.uniform(-np.pi, np.pi, (n_samples, n))
-    QD = rng.normal(size=(n_samples, n))
-    QDD = rng.normal(size=(n_samples, n))
-    W = stacked_standard_regressor(pin_model, Q, QD, QDD, sign_velocity_rad_s)
+    W = stacked_standard_regressor(pin_model, *_random_states(n, n_samples, seed), sign_velocity_rad_s)
     names = standard_parameter_names(pin_model)
     s = W.shape[1]
     norms = np.linalg.norm(W, axis=0)
     zero = norms <= 1e-12 * norms.max()
     nz = np.flatnonzero(~zero)
     Ws = W[:, nz] / norms[nz]
-    tol = DEFAULT_RANK_TOLERANCE if rank_tolerance is None else float(rank_tolerance)
     _, R, _ = sla.qr(Ws, mode="economic", pivoting=True)
     pivots = np.abs(np.diag(R))
+    if rank_tolerance is None:
+        tol = max(Ws.shape) * np.finfo(float).eps * RANK_TOLERANCE_FACTOR
+    else:
+        tol = float(rank_tolerance)
     rank = int(np.sum(pivots > tol * pivots[0]))
 
-    # preference order; greedy unpivoted QR (modified Gram-Schmidt with re-orthogonalisation)
+    # independent columns in preference order: an unpivoted QR (modified Gram-Schmidt with
+    # re-orthogonalisation) that accepts a column when its residual exceeds the same tolerance
     pref: list[int] = []
     for j in range(n):
         pref += [PARAMS_PER_JOINT * j + 11 + i for i in range(4)]
@@ -358,34 +426,39 @@ def compute_base_parameters(
         pref += [PARAMS_PER_JOINT * j + INERTIAL_FIELDS.index(f) for f in _INERTIAL_PREFERENCE]
     col_of = {c: i for i, c in enumerate(nz)}
     basis = np.zeros((Ws.shape[0], 0))
-    chosen: list[int] = []
+    chosen: dict[int, float] = {}
     for c in pref:
         if c not in col_of:
             continue
         v = Ws[:, col_of[c]].copy()
         for _ in range(2):
             v -= basis @ (basis.T @ v)
-        nv_ = np.linalg.norm(v)
+        nv_ = float(np.linalg.norm(v))
         if nv_ > tol * pivots[0]:
-            chosen.append(c)
+            chosen[c] = nv_
             basis = np.column_stack([basis, v / nv_])
     if len(chosen) != rank:
         raise RuntimeError(
-            f"base parameters: greedy selection found {len(chosen)} independent columns but the pivoted "
-            f"QR rank is {rank} (tolerance {tol:g}); the tolerance sits inside the pivot spectrum "
-            f"{np.array2string(pivots, precision=2)}"
+            f"base parameters: preference-ordered selection found {len(chosen)} independent columns but "
+            f"the pivoted QR rank is {rank} (tolerance {tol:g}); the tolerance sits inside the pivot "
+            f"spectrum {np.array2string(pivots, precision=2)}"
         )
     independent = np.array(sorted(chosen))  # base parameters in standard order
-    dependent = np.array([c for c in range(s) if c not in set(chosen)], dtype=int)
+    residuals = np.array([chosen[c] for c in independent])
+    dependent = np.array([c for c in range(s) if c not in chosen], dtype=int)
     # β from the QR of [W1 W2] (unscaled β = D1⁻¹ β_s D2)
     W1 = W[:, independent] / norms[independent]
-    dep_norm = np.where(norms[dependent] > 0, norms[dependent], 1.0)
+    dep_norm = np.where(zero[dependent], 1.0, norms[dependent])
     W2 = W[:, dependent] / dep_norm
     Qf, R1 = np.linalg.qr(W1)
     beta_s = sla.solve_triangular(R1, Qf.T @ W2)
+    beta_s[:, zero[dependent]] = 0.0
+    beta_s[np.abs(beta_s) < 1e-9] = 0.0  # round-off of exact dependencies (≤ 1e-11 here)
     beta = beta_s / norms[independent][:, None] * dep_norm[None, :]
-    beta[:, zero[dependent]] = 0.0
-    beta[np.abs(beta_s) < 1e-10] = 0.0  # round-off of exact dependencies
+    fit = np.linalg.norm(W2 - W1 @ beta_s, axis=0)
+    if fit.size and fit.max() > 1e3 * tol:
+        worst = names[dependent[int(np.argmax(fit))]]
+        raise RuntimeError(f"base parameters: dependent column {worst} is not reproduced (residual {fit.max():.3g})")
     return BaseParameterSet(
         standard_names=names,
         independent=independent,
@@ -393,6 +466,9 @@ def compute_base_parameters(
         beta=beta,
         tolerance=tol,
         pivots=pivots,
+        residuals=residuals,
+        weak=residuals < weak_tolerance,
+        weak_tolerance=float(weak_tolerance),
         unidentifiable=[names[i] for i in np.flatnonzero(zero)],
         sign_velocity_rad_s=float(sign_velocity_rad_s),
         n_joints=n,

@@ -33,6 +33,7 @@ import math
 from collections.abc import Mapping
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf, dpotrs
 
 from .model import RigidBodyModel
 from .observers import NonlinearDisturbanceObserver, SuperTwistingObserver
@@ -128,7 +129,12 @@ class _ObserverLaw:
         applied (e.g. after saturation): a = M(q)⁻¹(τ_applied − n̂) with that step's M and n̂."""
         if self._k == 0 or self._last_m is None:
             raise RuntimeError("set_applied_torque() called before step()")
-        a = np.linalg.solve(self._last_m, np.asarray(tau_applied, dtype=np.float64) - self._last_n)
+        rhs = np.subtract(tau_applied, self._last_n, dtype=np.float64)
+        chol, info = dpotrf(self._last_m)  # M is SPD: Cholesky + solve, ~2.5 µs for 6 joints
+        if info == 0:
+            a, info = dpotrs(chol, rhs)
+        if info != 0:
+            a = np.linalg.solve(self._last_m, rhs)
         self._hist[(self._k - 1) % self.input_delay_steps] = a
 
 

@@ -76,6 +76,12 @@ class Plant:
     # -- construction -------------------------------------------------------------------------
     def _urdf_text(self) -> str:
         root = ET.fromstring(sanitized_urdf(self.config.urdf_path))
+        # No geometry: inertias come from the file and nothing collides, and mesh paths relative to
+        # the original URDF (the Panda's meshes/...) would not resolve from the temporary file.
+        for link in root.iter("link"):
+            for tag in ("visual", "collision"):
+                for element in link.findall(tag):
+                    link.remove(element)
         # A link without <inertial> gets mass 1 kg and unit inertia from PyBullet's importer (a
         # "No inertial data for link" warning); pinocchio gives it none. Make it massless for both.
         for link in root.iter("link"):
@@ -125,6 +131,11 @@ class Plant:
         self.joint_indices = [names[j] for j in self.config.joint_names]
         self.locked_indices = [names[j.name] for j in movable_joints(self.config.urdf_path)
                                if j.name not in self.config.joint_names]
+        # PyBullet's inverse dynamics takes every movable DOF in joint-index order (locked ones too).
+        movable = [index for index in range(p.getNumJoints(self.body, physicsClientId=self.client))
+                   if p.getJointInfo(self.body, index, physicsClientId=self.client)[2] != p.JOINT_FIXED]
+        self._n_dofs = len(movable)
+        self._dof_columns = [movable.index(index) for index in self.joint_indices]
 
         c = self.client
         damping = (np.zeros(self.n) if self.config.joint_damping_nms is None
@@ -218,9 +229,11 @@ class Plant:
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
         """The plant's inverse dynamics: PyBullet's, plus the armature it emulates (for tests)."""
-        tau = p.calculateInverseDynamics(self.body, list(map(float, q)), list(map(float, qd)),
-                                         list(map(float, qdd)), physicsClientId=self.client)
-        return np.asarray(tau) + self.armature * np.asarray(qdd)
+        full = np.zeros((3, self._n_dofs))  # locked joints (the Panda's fingers) at rest at 0
+        full[:, self._dof_columns] = np.array([q, qd, qdd], dtype=float)
+        tau = p.calculateInverseDynamics(self.body, *(row.tolist() for row in full),
+                                         physicsClientId=self.client)
+        return np.asarray(tau)[self._dof_columns] + self.armature * np.asarray(qdd)
 
     def close(self) -> None:
         if self.client is not None:

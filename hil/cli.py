@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import tomllib
 from pathlib import Path
 
 from hil.config import DEFAULT_CONFIG, ConfigError, load_scenario
+from transport.errors import DriveFault, LinkError, SdoAbort
 
 
 def _emulator_config_path(config: str | None) -> tuple[Path, list[float] | None]:
@@ -65,6 +67,63 @@ def cmd_emulate(args) -> int:
     return 0
 
 
+def _progress(label: str):
+    """A one-line progress bar on stderr (stdout stays clean for --json)."""
+    def show(fraction: float) -> None:
+        bar = "#" * int(fraction * 30)
+        end = "\n" if fraction >= 1.0 else ""
+        print(f"\r{label:<28} [{bar:<30}] {fraction * 100:5.1f}%", end=end, file=sys.stderr, flush=True)
+    return show
+
+
+def _format_errors(result) -> str:
+    joints = len(result.rmse_deg)
+    lines = ["           " + "".join(f"{'joint ' + str(j + 1):>11}" for j in range(joints)) + "       mean"]
+    for name, values in (("RMSE deg", result.rmse_deg), ("mean|e| deg", result.mean_abs_deg),
+                         ("max|e| deg", result.max_abs_deg)):
+        lines.append(f"{name:<11}" + "".join(f"{v:11.5f}" for v in values) + f"{sum(values) / joints:11.5f}")
+    return "\n".join(lines)
+
+
+def cmd_run(args) -> int:
+    from hil.runner import run_experiment
+
+    scenario = load_scenario(args.config)
+    payload = args.payload if args.payload is not None else scenario.section("experiment").get("payloads_kg", [0.0])[0]
+    result = run_experiment(scenario, args.controller, payload, model_source=args.model,
+                            log_path=args.log, progress=_progress(f"{args.controller} {payload:g} kg"))
+    if args.json:
+        print(json.dumps({"controller": result.controller, "payload_kg": result.payload_kg,
+                          "model": result.model, "log": str(result.log_path),
+                          "rmse_deg": result.rmse_deg, "mean_abs_deg": result.mean_abs_deg,
+                          "max_abs_deg": result.max_abs_deg}))
+        return 0
+    print(f"{result.controller}, payload {result.payload_kg:g} kg (hidden from the controller), "
+          f"model {result.model}: {result.cycles} cycles in {result.wall_s:.1f} s")
+    print("tracking error over the curve (q_d − q):")
+    print(_format_errors(result))
+    print(f"log: {result.log_path}  (hil analyze {result.log_path})")
+    if result.dropped_records:
+        print(f"warning: {result.dropped_records} cycle records were dropped by the log writer")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from controller.trajectory import build_reference
+    from hil.compare import format_table, run_comparison
+
+    scenario = load_scenario(args.config)
+    cases = run_comparison(scenario, model_source=args.model, log_dir=args.log_dir,
+                           progress=None if args.json else _progress)
+    if args.json:
+        print(json.dumps({"model": cases[0].model if cases else None, "cases": [
+            {"payload_kg": c.payload_kg, "controller": c.controller, "rmse_deg": c.rmse_deg,
+             "mean_abs_deg": c.mean_abs_deg, "max_abs_deg": c.max_abs_deg} for c in cases]}))
+        return 0
+    print(format_table(cases))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
@@ -92,6 +151,32 @@ def build_parser() -> argparse.ArgumentParser:
     emulate.add_argument("--transport", choices=("zmq", "ethercat"), default="zmq")
     emulate.add_argument("--ifname", help="network interface for --transport ethercat")
     emulate.set_defaults(func=cmd_emulate)
+
+    run = sub.add_parser(
+        "run", help="run one controller along the scenario's trajectory against emulated drives",
+        description="Start an emulator process, enable the drives (CiA-402), run one law along the "
+                    "reference in lockstep over ZeroMQ, log every cycle, print per-joint tracking errors.")
+    run.add_argument("config", nargs="?", help=f"scenario TOML (default {DEFAULT_CONFIG.name})")
+    run.add_argument("--controller", choices=("idc", "idc_ndo", "ppc_stdo"), default="ppc_stdo")
+    run.add_argument("--payload", type=float, metavar="KG",
+                     help="payload on the flange, hidden from the controller (default: the first case)")
+    run.add_argument("--model", choices=("auto", "identified", "urdf"), default="auto",
+                     help="controller model: identified (from hil identify), urdf (nominal), or auto: "
+                          "identified when the model file exists (default)")
+    run.add_argument("--log", type=Path, help="cycle log path (default logs/<controller>-<payload>-<time>.cyclelog)")
+    run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.set_defaults(func=cmd_run)
+
+    compare = sub.add_parser(
+        "compare", help="the paper's Table 2: three controllers × light and heavy payload",
+        description="Run IDC, IDC+NDO and PPC+STDO under each payload of [experiment].payloads_kg "
+                    "(hidden from the controllers) and print Table 2's layout with improvements.")
+    compare.add_argument("config", nargs="?", help=f"scenario TOML (default {DEFAULT_CONFIG.name})")
+    compare.add_argument("--model", choices=("auto", "identified", "urdf"), default="auto")
+    compare.add_argument("--log-dir", type=Path, default=Path("logs"), help="where the cycle logs go")
+    compare.add_argument("--json", action="store_true",
+                         help='print {"cases": [{"payload_kg", "controller", "rmse_deg", ...}]}')
+    compare.set_defaults(func=cmd_compare)
     return parser
 
 
@@ -102,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
-    except (ConfigError, ValueError) as error:
+    except (ConfigError, ValueError, LinkError, DriveFault, SdoAbort) as error:
         print(f"hil {args.command}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

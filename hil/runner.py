@@ -1,0 +1,268 @@
+"""Experiment runner: start an emulator process, bring the drives up, run one law along the
+reference, log every cycle, bring the drives down, report tracking errors.
+
+The controller side sees only what a real drive sends: it reads the scenario, the URDF (public) and
+the identified model file; it hands the emulator's configuration to the emulator process as a path
+and never opens it.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from controller.cia402_master import SHUTDOWN, EnableSequence, check_enabled
+from controller.laws import make_law
+from controller.model import RigidBodyModel
+from controller.trajectory import Reference, build_reference
+from hil.config import ConfigError, Scenario
+from hil.cyclelog import CycleLogWriter
+from transport import cia402, pdo
+from transport.errors import DriveFault, LinkError
+from transport.scaling import DriveScaling
+from transport.zmq_link import ZmqLink
+
+ENABLE_TIMEOUT_CYCLES = 2000
+SHUTDOWN_CYCLES = 20
+
+
+@dataclass
+class RunResult:
+    controller: str
+    payload_kg: float
+    model: str
+    log_path: Path
+    cycles: int
+    rmse_deg: list[float]
+    mean_abs_deg: list[float]
+    max_abs_deg: list[float]
+    dropped_records: int = 0
+    wall_s: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def mean_rmse_deg(self) -> float:
+        return float(np.mean(self.rmse_deg))
+
+
+class EmulatorProcess:
+    """`hil emulate` in a child process, on a private ipc endpoint; stopped with SIGINT."""
+
+    def __init__(self, emulator_config: Path, payload_kg: float, payload_com_m, initial_q,
+                 clock: str = "lockstep", endpoint: str | None = None):
+        self.endpoint = endpoint or f"ipc://{tempfile.gettempdir()}/hil-{os.getpid()}-{uuid.uuid4().hex[:8]}.sock"
+        command = [sys.executable, "-m", "hil.cli", "emulate", str(emulator_config),
+                   "--endpoint", self.endpoint, "--clock", clock, "--payload", repr(float(payload_kg)),
+                   "--initial-q", *[repr(float(v)) for v in initial_q]]
+        if payload_com_m is not None:
+            command += ["--payload-com", *[repr(float(v)) for v in payload_com_m]]
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60.0
+        while True:
+            line = self.process.stdout.readline()
+            if line.startswith("hil emulate:"):
+                break
+            if not line and self.process.poll() is not None:
+                raise ConfigError(f"the emulator did not start: {self.process.stderr.read().strip()}")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise LinkError("the emulator did not report ready within 60 s")
+
+    def stop(self) -> int:
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        self.process.stdout.close()
+        self.process.stderr.close()
+        if self.endpoint.startswith("ipc://"):
+            Path(self.endpoint[len("ipc://"):]).unlink(missing_ok=True)
+        return self.process.returncode
+
+
+def load_model(scenario: Scenario, source: str) -> tuple[RigidBodyModel, str]:
+    """The controller's model: identified (if its file exists) or nominal from the URDF."""
+    experiment = scenario.section("experiment")
+    model_file = scenario.resolve(experiment.get("model_file", "identified.json"))
+    if source not in ("identified", "urdf", "auto"):
+        raise ConfigError(f"model = {source!r}; expected identified, urdf or auto")
+    if source in ("identified", "auto") and model_file.exists():
+        from controller.model_file import load_model_file
+
+        return load_model_file(model_file, scenario.urdf_path), f"identified ({model_file.name})"
+    if source == "identified" and experiment.get("model", "identified") != "identified":
+        raise ConfigError(f"--model identified: {model_file} does not exist; run hil identify first")
+    return RigidBodyModel.from_urdf(scenario.urdf_path), "urdf (nominal)"
+
+
+def read_scaling(link) -> DriveScaling:
+    """Drive units from what each drive reports: 0x6076, 0x6072, 0x608F, 0x6091."""
+    rated, gear, counts, max_torque = [], [], [], []
+    for d in range(link.n_drives):
+        rated.append(link.read_parameter(d, cia402.RATED_TORQUE))
+        max_torque.append(link.read_parameter(d, cia402.MAX_TORQUE))
+        counts.append(link.read_parameter(d, cia402.POSITION_ENCODER_RESOLUTION, 1)
+                      / link.read_parameter(d, cia402.POSITION_ENCODER_RESOLUTION, 2))
+        gear.append(link.read_parameter(d, cia402.GEAR_RATIO, 1) / link.read_parameter(d, cia402.GEAR_RATIO, 2))
+    return DriveScaling.from_lists(rated, gear, counts, max_torque)
+
+
+def enable_drives(link, rx: np.ndarray, tx: np.ndarray, hold_torque) -> np.ndarray:
+    """Run the enable sequence cycle by cycle; while the brakes open, command hold_torque(tx)."""
+    sequence = EnableSequence(link.n_drives, timeout_cycles=ENABLE_TIMEOUT_CYCLES)
+    while not EnableSequence.done(tx["statusword"]):
+        rx["controlword"] = sequence.controlwords(tx["statusword"], tx["error_code"])
+        rx["target_torque"] = hold_torque(tx)
+        tx = link.exchange(rx)
+    return tx
+
+
+def tracking_errors(log, reference: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RMSE, mean |e| and max |e| per joint in degrees over the curve phase."""
+    start = reference.curve_start_index
+    end = getattr(reference, "curve_end_index", len(reference.t_s))
+    error = np.rad2deg(log["q_d"][start:end] - log["q"][start:end])
+    return (np.sqrt(np.mean(error ** 2, axis=0)), np.mean(np.abs(error), axis=0),
+            np.max(np.abs(error), axis=0))
+
+
+def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model_source: str = "auto",
+                   log_path: Path | None = None, reference: Reference | None = None,
+                   progress=None, payload_com_m=None) -> RunResult:
+    started = time.monotonic()
+    period_s = scenario.period_s
+    experiment = scenario.section("experiment")
+    trajectory = scenario.section("trajectory")
+    if reference is None:
+        reference = build_reference(scenario.urdf_path, scenario.flange_frame, trajectory, period_s)
+    model, model_name = load_model(scenario, model_source)
+    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
+    law = make_law(controller, model, period_s, scenario.controller_gains(controller),
+                   input_delay_steps=delay)
+    com = payload_com_m if payload_com_m is not None else experiment.get("payload_com_m")
+    home = np.asarray(trajectory["home_q_rad"], float)
+    if log_path is None:
+        log_dir = Path(experiment.get("log_dir", "logs"))
+        log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = log_dir / f"{controller}-{payload_kg:g}kg-{time.strftime('%Y%m%d-%H%M%S')}.cyclelog"
+    log_path = Path(log_path)
+
+    emulator = EmulatorProcess(scenario.emulator_path, payload_kg, com, home,
+                               clock=scenario.section("cycle").get("clock", "lockstep"))
+    link = ZmqLink(emulator.endpoint, float(scenario.section("transport").get("timeout_s", 2.0)))
+    n = len(scenario.joint_names)
+    metadata = {"controller": controller, "payload_kg": payload_kg, "model": model_name,
+                "scenario": str(scenario.path), "period_s": period_s,
+                "curve_start_index": reference.curve_start_index, "joints": scenario.joint_names}
+    notes = []
+    try:
+        link.open()
+        if link.n_drives != n:
+            raise LinkError(f"the emulator has {link.n_drives} drives, the scenario's arm {n} joints")
+        for d in range(n):
+            link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
+        scaling = read_scaling(link)
+        rx = pdo.rx_image(n)
+        rx["mode"] = cia402.MODE_CST
+        tx = link.exchange(rx)
+
+        def hold(tx_now):
+            q_now = scaling.counts_to_position(tx_now["position"])
+            return scaling.torque_to_permille(model.gravity(q_now))
+
+        # The writer process starts before the drives are enabled: its start-up takes longer than
+        # the emulator's 100 ms communication watchdog.
+        with CycleLogWriter(log_path, n, metadata) as writer:
+            tx = enable_drives(link, rx, tx, hold)
+            fields = writer.fields
+            steps = len(reference.t_s)
+            report_every = max(1, steps // 50)
+            law.reset(scaling.counts_to_position(tx["position"]), scaling.counts_to_velocity(tx["velocity"]))
+            clock = time.perf_counter_ns
+            for k in range(steps):
+                t0 = clock()
+                q = scaling.counts_to_position(tx["position"])
+                qd = scaling.counts_to_velocity(tx["velocity"])
+                q_d, qd_d, qdd_d = reference.sample(k)
+                tau = law.step(q, qd, q_d, qd_d, qdd_d)
+                permille = scaling.torque_to_permille(tau)
+                if hasattr(law, "set_applied_torque"):
+                    law.set_applied_torque(scaling.permille_to_torque(permille))
+                rx["target_torque"] = permille
+                t1 = clock()
+                tx_sent_cw = rx["controlword"].copy()
+                tx = link.exchange(rx)
+                t2 = clock()
+                fields["t_s"][...] = k * period_s
+                fields["cycle"][...] = k
+                fields["q"][:] = q
+                fields["qd"][:] = qd
+                fields["q_d"][:] = q_d
+                fields["qd_d"][:] = qd_d
+                fields["qdd_d"][:] = qdd_d
+                fields["tau_cmd"][:] = tau
+                fields["d_hat"][:] = law.d_hat
+                fields["controlword"][:] = tx_sent_cw
+                fields["target_torque"][:] = permille
+                fields["statusword"][:] = tx["statusword"]
+                fields["position_counts"][:] = tx["position"]
+                fields["velocity_counts"][:] = tx["velocity"]
+                fields["torque_actual"][:] = tx["torque_actual"]
+                fields["error_code"][:] = tx["error_code"]
+                fields["read_ns"][...] = t2 - t1  # the exchange: outputs out and inputs in
+                fields["compute_ns"][...] = t1 - t0
+                fields["write_ns"][...] = 0
+                fields["cycle_ns"][...] = t2 - t0
+                writer.push()
+                check_enabled(tx["statusword"], tx["error_code"])
+                if progress is not None and k % report_every == 0:
+                    progress(k / steps)
+            dropped = writer.dropped
+        if progress is not None:
+            progress(1.0)
+        rx["controlword"] = SHUTDOWN  # → Ready to switch on: torque off, brakes on
+        rx["target_torque"] = 0
+        for _ in range(SHUTDOWN_CYCLES):
+            tx = link.exchange(rx)
+    except BaseException:
+        _safe_stop(link, n)
+        raise
+    finally:
+        link.close()
+        code = emulator.stop()
+        if code not in (0, None):
+            notes.append(f"emulator exited with {code}")
+
+    from hil.cyclelog import read_cycle_log
+
+    log = read_cycle_log(log_path)
+    rmse, mean_abs, max_abs = tracking_errors(log, reference)
+    return RunResult(controller, payload_kg, model_name, log_path, len(log.records), rmse.tolist(),
+                     mean_abs.tolist(), max_abs.tolist(), dropped, time.monotonic() - started, notes)
+
+
+def _safe_stop(link, n: int) -> None:
+    """On error or Ctrl-C: quick stop, then disable, so no drive is left enabled."""
+    if link.socket is None:
+        return
+    rx = pdo.rx_image(n)
+    rx["mode"] = cia402.MODE_CST
+    try:
+        for controlword, cycles in ((0x0002, 200), (SHUTDOWN, 5)):
+            rx["controlword"] = controlword
+            for _ in range(cycles):
+                link.exchange(rx)
+    except (LinkError, DriveFault, OSError):
+        pass
