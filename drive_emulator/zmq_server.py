@@ -144,14 +144,16 @@ class ZmqServer:
         """Answer every request waiting on the socket, without blocking."""
         while True:
             try:
-                identity, data = self.socket.recv_multipart(zmq.NOBLOCK)[-2:]
+                frames = self.socket.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
                 return
-            except ValueError:
+            if len(frames) < 2:
                 self.errors += 1  # a frame without identity: not from a DEALER/REQ
                 continue
-            reply = self.handle(data, time.monotonic())
-            self.socket.send_multipart([identity, reply])
+            reply = self.handle(frames[-1], time.monotonic())
+            # The envelope goes back as it came: [identity, reply] for a DEALER, [identity, b"",
+            # reply] for a REQ (whose empty delimiter frame must be returned, or REQ drops the reply).
+            self.socket.send_multipart(frames[:-1] + [reply])
 
     def serve(self) -> None:
         """Serve until stop() or SIGINT/SIGTERM (see install_signal_handlers)."""

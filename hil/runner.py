@@ -138,6 +138,119 @@ def tracking_errors(log, reference: Reference) -> tuple[np.ndarray, np.ndarray, 
             np.max(np.abs(error), axis=0))
 
 
+class DriveSession:
+    """An emulator process, the link to it, drives in CST with known scaling; context manager.
+
+    On leaving (normally, on error or Ctrl-C) every drive is brought down (quick stop, then shutdown)
+    before the link closes and the emulator stops.
+    """
+
+    def __init__(self, scenario: Scenario, payload_kg: float, payload_com_m, initial_q):
+        self.scenario = scenario
+        self.n = len(scenario.joint_names)
+        self.emulator = EmulatorProcess(scenario.emulator_path, payload_kg, payload_com_m, initial_q,
+                                        clock=scenario.section("cycle").get("clock", "lockstep"))
+        self.link = ZmqLink(self.emulator.endpoint, float(scenario.section("transport").get("timeout_s", 2.0)))
+        self.notes: list[str] = []
+
+    def __enter__(self) -> "DriveSession":
+        try:
+            self.link.open()
+            if self.link.n_drives != self.n:
+                raise LinkError(f"the emulator has {self.link.n_drives} drives, the scenario's arm "
+                                f"{self.n} joints")
+            for d in range(self.n):
+                self.link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
+            self.scaling = read_scaling(self.link)
+            self.rx = pdo.rx_image(self.n)
+            self.rx["mode"] = cia402.MODE_CST
+            self.tx = self.link.exchange(self.rx)
+        except BaseException:
+            self._close()
+            raise
+        return self
+
+    def enable(self, hold_torque_nm) -> None:
+        """Enable every drive; while the brakes open, command hold_torque_nm(q) (e.g. gravity)."""
+        def hold(tx):
+            return self.scaling.torque_to_permille(hold_torque_nm(self.scaling.counts_to_position(tx["position"])))
+        self.tx = enable_drives(self.link, self.rx, self.tx, hold)
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.rx["controlword"] = SHUTDOWN  # → Ready to switch on: torque off, brakes on
+            self.rx["target_torque"] = 0
+            for _ in range(SHUTDOWN_CYCLES):
+                self.tx = self.link.exchange(self.rx)
+        else:
+            _safe_stop(self.link, self.n)
+        self._close()
+
+    def _close(self) -> None:
+        self.link.close()
+        code = self.emulator.stop()
+        if code not in (0, None):
+            self.notes.append(f"emulator exited with {code}")
+
+
+def track(session: DriveSession, law, reference, writer: CycleLogWriter, progress=None) -> None:
+    """The cyclic loop: measure, compute, send, log — one reference sample per cycle.
+
+    Runs from the drives' first Operation-enabled cycle; fails with DriveFault if a drive leaves
+    Operation enabled. In lockstep the exchange holds both the write and the read; its duration is
+    logged as read_ns.
+    """
+    scaling, link, rx = session.scaling, session.link, session.rx
+    tx = session.tx
+    fields = writer.fields
+    period_s = session.scenario.period_s
+    steps = len(reference.t_s)
+    report_every = max(1, steps // 50)
+    applied = getattr(law, "set_applied_torque", None)
+    law.reset(scaling.counts_to_position(tx["position"]), scaling.counts_to_velocity(tx["velocity"]))
+    clock = time.perf_counter_ns
+    for k in range(steps):
+        t0 = clock()
+        q = scaling.counts_to_position(tx["position"])
+        qd = scaling.counts_to_velocity(tx["velocity"])
+        q_d, qd_d, qdd_d = reference.sample(k)
+        tau = law.step(q, qd, q_d, qd_d, qdd_d)
+        permille = scaling.torque_to_permille(tau)  # quantised and clamped at 0x6072, as sent
+        if applied is not None:
+            applied(scaling.permille_to_torque(permille))
+        rx["target_torque"] = permille
+        t1 = clock()
+        tx = link.exchange(rx)
+        t2 = clock()
+        fields["t_s"][...] = k * period_s
+        fields["cycle"][...] = k
+        fields["q"][:] = q
+        fields["qd"][:] = qd
+        fields["q_d"][:] = q_d
+        fields["qd_d"][:] = qd_d
+        fields["qdd_d"][:] = qdd_d
+        fields["tau_cmd"][:] = tau
+        fields["d_hat"][:] = law.d_hat
+        fields["controlword"][:] = rx["controlword"]
+        fields["target_torque"][:] = permille
+        fields["statusword"][:] = tx["statusword"]
+        fields["position_counts"][:] = tx["position"]
+        fields["velocity_counts"][:] = tx["velocity"]
+        fields["torque_actual"][:] = tx["torque_actual"]
+        fields["error_code"][:] = tx["error_code"]
+        fields["read_ns"][...] = t2 - t1
+        fields["compute_ns"][...] = t1 - t0
+        fields["write_ns"][...] = 0
+        fields["cycle_ns"][...] = t2 - t0
+        writer.push()
+        check_enabled(tx["statusword"], tx["error_code"])
+        if progress is not None and k % report_every == 0:
+            progress(k / steps)
+    session.tx = tx
+    if progress is not None:
+        progress(1.0)
+
+
 def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model_source: str = "auto",
                    log_path: Path | None = None, reference: Reference | None = None,
                    progress=None, payload_com_m=None) -> RunResult:
@@ -152,105 +265,32 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
     law = make_law(controller, model, period_s, scenario.controller_gains(controller),
                    input_delay_steps=delay)
     com = payload_com_m if payload_com_m is not None else experiment.get("payload_com_m")
-    home = np.asarray(trajectory["home_q_rad"], float)
     if log_path is None:
         log_dir = Path(experiment.get("log_dir", "logs"))
         log_dir.mkdir(parents=True, exist_ok=True)
         log_path = log_dir / f"{controller}-{payload_kg:g}kg-{time.strftime('%Y%m%d-%H%M%S')}.cyclelog"
     log_path = Path(log_path)
-
-    emulator = EmulatorProcess(scenario.emulator_path, payload_kg, com, home,
-                               clock=scenario.section("cycle").get("clock", "lockstep"))
-    link = ZmqLink(emulator.endpoint, float(scenario.section("transport").get("timeout_s", 2.0)))
-    n = len(scenario.joint_names)
     metadata = {"controller": controller, "payload_kg": payload_kg, "model": model_name,
                 "scenario": str(scenario.path), "period_s": period_s,
-                "curve_start_index": reference.curve_start_index, "joints": scenario.joint_names}
-    notes = []
-    try:
-        link.open()
-        if link.n_drives != n:
-            raise LinkError(f"the emulator has {link.n_drives} drives, the scenario's arm {n} joints")
-        for d in range(n):
-            link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
-        scaling = read_scaling(link)
-        rx = pdo.rx_image(n)
-        rx["mode"] = cia402.MODE_CST
-        tx = link.exchange(rx)
-
-        def hold(tx_now):
-            q_now = scaling.counts_to_position(tx_now["position"])
-            return scaling.torque_to_permille(model.gravity(q_now))
-
+                "curve_start_index": reference.curve_start_index,
+                "curve_end_index": getattr(reference, "curve_end_index", -1),
+                "joints": scenario.joint_names}
+    session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"])
+    with session:
         # The writer process starts before the drives are enabled: its start-up takes longer than
         # the emulator's 100 ms communication watchdog.
-        with CycleLogWriter(log_path, n, metadata) as writer:
-            tx = enable_drives(link, rx, tx, hold)
-            fields = writer.fields
-            steps = len(reference.t_s)
-            report_every = max(1, steps // 50)
-            law.reset(scaling.counts_to_position(tx["position"]), scaling.counts_to_velocity(tx["velocity"]))
-            clock = time.perf_counter_ns
-            for k in range(steps):
-                t0 = clock()
-                q = scaling.counts_to_position(tx["position"])
-                qd = scaling.counts_to_velocity(tx["velocity"])
-                q_d, qd_d, qdd_d = reference.sample(k)
-                tau = law.step(q, qd, q_d, qd_d, qdd_d)
-                permille = scaling.torque_to_permille(tau)
-                if hasattr(law, "set_applied_torque"):
-                    law.set_applied_torque(scaling.permille_to_torque(permille))
-                rx["target_torque"] = permille
-                t1 = clock()
-                tx_sent_cw = rx["controlword"].copy()
-                tx = link.exchange(rx)
-                t2 = clock()
-                fields["t_s"][...] = k * period_s
-                fields["cycle"][...] = k
-                fields["q"][:] = q
-                fields["qd"][:] = qd
-                fields["q_d"][:] = q_d
-                fields["qd_d"][:] = qd_d
-                fields["qdd_d"][:] = qdd_d
-                fields["tau_cmd"][:] = tau
-                fields["d_hat"][:] = law.d_hat
-                fields["controlword"][:] = tx_sent_cw
-                fields["target_torque"][:] = permille
-                fields["statusword"][:] = tx["statusword"]
-                fields["position_counts"][:] = tx["position"]
-                fields["velocity_counts"][:] = tx["velocity"]
-                fields["torque_actual"][:] = tx["torque_actual"]
-                fields["error_code"][:] = tx["error_code"]
-                fields["read_ns"][...] = t2 - t1  # the exchange: outputs out and inputs in
-                fields["compute_ns"][...] = t1 - t0
-                fields["write_ns"][...] = 0
-                fields["cycle_ns"][...] = t2 - t0
-                writer.push()
-                check_enabled(tx["statusword"], tx["error_code"])
-                if progress is not None and k % report_every == 0:
-                    progress(k / steps)
+        with CycleLogWriter(log_path, session.n, metadata) as writer:
+            session.enable(model.gravity)
+            track(session, law, reference, writer, progress)
             dropped = writer.dropped
-        if progress is not None:
-            progress(1.0)
-        rx["controlword"] = SHUTDOWN  # → Ready to switch on: torque off, brakes on
-        rx["target_torque"] = 0
-        for _ in range(SHUTDOWN_CYCLES):
-            tx = link.exchange(rx)
-    except BaseException:
-        _safe_stop(link, n)
-        raise
-    finally:
-        link.close()
-        code = emulator.stop()
-        if code not in (0, None):
-            notes.append(f"emulator exited with {code}")
 
     from hil.cyclelog import read_cycle_log
 
     log = read_cycle_log(log_path)
     rmse, mean_abs, max_abs = tracking_errors(log, reference)
     return RunResult(controller, payload_kg, model_name, log_path, len(log.records), rmse.tolist(),
-                     mean_abs.tolist(), max_abs.tolist(), dropped, time.monotonic() - started, notes)
+                     mean_abs.tolist(), max_abs.tolist(), dropped, time.monotonic() - started,
+                     session.notes)
 
 
 def _safe_stop(link, n: int) -> None:

@@ -1,0 +1,233 @@
+"""Mailbox protocol (ETG.1000.4/.6) and CoE SDO server over one drive's ObjectDictionary.
+
+Input: the content of the SM0 (receive) mailbox as the master wrote it; output: the mailbox to put
+into SM1, or None. What SOEM 1.4 sends and checks is in shared/reference/ethercat.md §2.7–2.8:
+- mailbox header 6 B: length u16 (bytes after the header), address u16, channel/priority u8,
+  type (bits 0–3; 3 = CoE, 0 = error) | counter << 4 (1..7, 0 = not used);
+- CoE header u16: service << 12 (2 = SDO request, 3 = SDO response, 8 = SDO information);
+- SDO: command u8, index u16, subindex u8, 4 data bytes.
+Served: expedited and normal upload and download, segmented upload and download, abort (with the
+object dictionary's CiA 301 code), master abort. Not served: complete access (abort 0x06010004; the
+SII does not advertise it), SDO information (SDO info error reply).
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+
+from transport.errors import ABORT_LENGTH, SdoAbort
+
+from drive_emulator.objects import ObjectDictionary
+
+log = logging.getLogger("hil.ethercat.coe")
+
+MBX_HEADER_SIZE = 6
+MBX_TYPE_ERR = 0x00
+MBX_TYPE_COE = 0x03
+COE_EMERGENCY = 1
+COE_SDO_REQUEST = 2
+COE_SDO_RESPONSE = 3
+COE_SDO_INFO = 8
+
+# Mailbox error detail codes (ETG.1000.6 Table 29; SOEM ethercatprint.c).
+MBXERR_SYNTAX = 0x0001
+MBXERR_UNSUPPORTED_PROTOCOL = 0x0002
+MBXERR_INVALID_HEADER = 0x0005
+MBXERR_SIZE_TOO_SHORT = 0x0006
+MBXERR_INVALID_SIZE = 0x0008
+
+ABORT_TOGGLE = 0x05030000
+ABORT_COMMAND = 0x05040001
+ABORT_UNSUPPORTED = 0x06010000
+ABORT_COMPLETE_ACCESS = 0x06010004
+ABORT_TOO_LONG = 0x06070012
+ABORT_TOO_SHORT = 0x06070013
+ABORT_GENERAL = 0x08000000
+
+SDO_HEADER_SIZE = 2 + 4 + 4  # CoE header, command + index + subindex, data / size
+
+
+def next_counter(counter: int) -> int:
+    return 1 if counter >= 7 else counter + 1
+
+
+class CoeServer:
+    """One drive's mailbox endpoint. `out_size` is the SM1 length (the largest reply)."""
+
+    def __init__(self, od: ObjectDictionary, out_size: int = 128, drive: int | None = None):
+        self.od = od
+        self.out_size = out_size
+        self.drive = drive
+        self.stats = {"requests": 0, "aborts": 0, "mailbox_errors": 0, "repeated": 0}
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget counters and transfers in progress (INIT, mailbox reconfigured)."""
+        self._last_counter = 0
+        self._counter = 0
+        self._upload: tuple[int, int, bytes, int] | None = None  # index, sub, remaining, toggle
+        self._download: dict | None = None
+
+    # -- mailbox ----------------------------------------------------------------------------------
+    def _mailbox(self, kind: int, payload: bytes) -> bytes:
+        self._counter = next_counter(self._counter)
+        return struct.pack("<HHBB", len(payload), 0, 0, kind | self._counter << 4) + payload
+
+    def _mailbox_error(self, detail: int) -> bytes:
+        self.stats["mailbox_errors"] += 1
+        return self._mailbox(MBX_TYPE_ERR, struct.pack("<HH", 0x0001, detail))
+
+    def handle(self, mailbox: bytes) -> bytes | None:
+        if len(mailbox) < MBX_HEADER_SIZE:
+            return self._mailbox_error(MBXERR_SIZE_TOO_SHORT)
+        length, _address, _channel, type_counter = struct.unpack_from("<HHBB", mailbox)
+        kind, counter = type_counter & 0x0F, type_counter >> 4 & 0x07
+        if length > len(mailbox) - MBX_HEADER_SIZE:
+            return self._mailbox_error(MBXERR_INVALID_SIZE)
+        if counter and counter == self._last_counter:
+            # A repeated request (the master sent it again because it missed our reply to the first):
+            # not executed twice. The reply to the first one is in SM1 or was read.
+            self.stats["repeated"] += 1
+            return None
+        self._last_counter = counter
+        self.stats["requests"] += 1
+        body = mailbox[MBX_HEADER_SIZE:MBX_HEADER_SIZE + length]
+        if kind != MBX_TYPE_COE:
+            return self._mailbox_error(MBXERR_UNSUPPORTED_PROTOCOL)
+        if len(body) < 2:
+            return self._mailbox_error(MBXERR_SIZE_TOO_SHORT)
+        service = struct.unpack_from("<H", body)[0] >> 12
+        if service == COE_SDO_REQUEST:
+            if len(body) < 6:
+                return self._mailbox_error(MBXERR_SIZE_TOO_SHORT)
+            return self._sdo(body)
+        if service == COE_SDO_INFO:
+            # SDO information error request (opcode 7), abort code "unsupported access".
+            return self._mailbox(MBX_TYPE_COE, struct.pack("<HBBHI", COE_SDO_INFO << 12, 0x07, 0, 0,
+                                                           ABORT_UNSUPPORTED))
+        return self._mailbox_error(MBXERR_INVALID_HEADER)
+
+    # -- SDO --------------------------------------------------------------------------------------
+    def _reply(self, command: int, index: int, sub: int, data: bytes = b"\x00\x00\x00\x00") -> bytes:
+        return self._mailbox(MBX_TYPE_COE, struct.pack("<HBHB", COE_SDO_RESPONSE << 12, command, index, sub) + data)
+
+    def _abort(self, index: int, sub: int, code: int) -> bytes:
+        self.stats["aborts"] += 1
+        self._upload = self._download = None
+        # An abort travels as an SDO *request* (service 2): SOEM recognises it by command 0x80 only
+        # after the response check (service 3, same index) failed.
+        return self._mailbox(MBX_TYPE_COE, struct.pack("<HBHBI", COE_SDO_REQUEST << 12, 0x80, index, sub, code))
+
+    def _sdo(self, body: bytes) -> bytes | None:
+        command = body[2]
+        index, sub = (struct.unpack_from("<HB", body, 3) if len(body) >= 6 else (0, 0))
+        ccs = command >> 5
+        try:
+            if ccs == 1:
+                return self._download_initiate(command, index, sub, body)
+            if ccs == 0:
+                return self._download_segment(command, body)
+            if ccs == 2:
+                return self._upload_initiate(command, index, sub)
+            if ccs == 3:
+                return self._upload_segment(command)
+            if ccs == 4:  # abort from the master: drop the transfer, no reply
+                self._upload = self._download = None
+                return None
+            return self._abort(index, sub, ABORT_COMMAND)
+        except SdoAbort as abort:
+            return self._abort(index, sub, abort.code)
+        except Exception:  # a bug behind a getter/setter must not take the bus down
+            log.exception("drive %s: SDO 0x%04X:%02X failed", self.drive, index, sub)
+            return self._abort(index, sub, ABORT_GENERAL)
+
+    def _upload_initiate(self, command: int, index: int, sub: int) -> bytes:
+        self._upload = self._download = None
+        if command & 0x10:
+            raise SdoAbort(ABORT_COMPLETE_ACCESS, index, sub)
+        data = self.od.entry(index, sub).encode()
+        if 0 < len(data) <= 4:
+            cmd = 0x43 | (4 - len(data)) << 2  # expedited, size indicated
+            return self._reply(cmd, index, sub, data.ljust(4, b"\x00"))
+        room = self.out_size - MBX_HEADER_SIZE - SDO_HEADER_SIZE
+        first, rest = data[:room], data[room:]
+        if rest:
+            self._upload = (index, sub, rest, 0x00)
+        return self._reply(0x41, index, sub, struct.pack("<I", len(data)) + first)
+
+    def _upload_segment(self, command: int) -> bytes:
+        if self._upload is None:
+            raise SdoAbort(ABORT_COMMAND, 0, 0, detail="upload segment without an upload in progress")
+        index, sub, remaining, toggle = self._upload
+        if command & 0x10 != toggle:
+            raise SdoAbort(ABORT_TOGGLE, index, sub)
+        room = self.out_size - MBX_HEADER_SIZE - 3
+        chunk, remaining = remaining[:room], remaining[room:]
+        cmd = toggle | (0x00 if remaining else 0x01)
+        if len(chunk) < 7:
+            cmd |= (7 - len(chunk)) << 1
+        self._upload = (index, sub, remaining, toggle ^ 0x10) if remaining else None
+        payload = bytes([cmd]) + chunk.ljust(7, b"\x00")
+        return self._mailbox(MBX_TYPE_COE, struct.pack("<H", COE_SDO_RESPONSE << 12) + payload)
+
+    def _download_initiate(self, command: int, index: int, sub: int, body: bytes) -> bytes:
+        self._upload = self._download = None
+        if command & 0x10:
+            raise SdoAbort(ABORT_COMPLETE_ACCESS, index, sub)
+        entry = self.od.entry(index, sub)  # aborts for a missing object/subindex
+        if len(body) < SDO_HEADER_SIZE:
+            raise SdoAbort(ABORT_COMMAND, index, sub, detail="download request shorter than 10 bytes")
+        if command & 0x02:  # expedited
+            size = 4 - (command >> 2 & 0x03) if command & 0x01 else (entry.size_bytes or 4)
+            self._store(entry, body[6:6 + size])
+            return self._reply(0x60, index, sub)
+        if not command & 0x01:
+            raise SdoAbort(ABORT_COMMAND, index, sub, detail="normal download without a size")
+        size = struct.unpack_from("<I", body, 6)[0]
+        data = body[10:10 + size]
+        if entry.datatype != "str" and size != entry.size_bytes:
+            raise SdoAbort(ABORT_TOO_LONG if size > entry.size_bytes else ABORT_TOO_SHORT, index, sub,
+                           detail=f"{entry.name} is {entry.size_bytes} bytes, download announces {size}")
+        if len(data) < size:
+            self._download = {"entry": entry, "index": index, "sub": sub, "size": size,
+                              "data": bytearray(data), "toggle": 0x00}
+        else:
+            self._store(entry, data)
+        return self._reply(0x60, index, sub)
+
+    def _download_segment(self, command: int, body: bytes) -> bytes:
+        state = self._download
+        if state is None:
+            raise SdoAbort(ABORT_COMMAND, 0, 0, detail="download segment without a download in progress")
+        index, sub = state["index"], state["sub"]
+        if command & 0x10 != state["toggle"]:
+            raise SdoAbort(ABORT_TOGGLE, index, sub)
+        segment = body[3:]
+        if len(segment) == 7:
+            segment = segment[:7 - (command >> 1 & 0x07)]
+        state["data"] += segment
+        state["toggle"] ^= 0x10
+        if len(state["data"]) > state["size"]:
+            raise SdoAbort(ABORT_TOO_LONG, index, sub, detail="more segment data than announced")
+        reply = self._mailbox(MBX_TYPE_COE, struct.pack("<HB", COE_SDO_RESPONSE << 12, 0x20 | command & 0x10)
+                              + bytes(7))
+        if command & 0x01:  # last segment
+            self._download = None
+            if len(state["data"]) != state["size"]:
+                raise SdoAbort(ABORT_TOO_SHORT, index, sub, detail="less segment data than announced")
+            self._store(state["entry"], bytes(state["data"]))
+        return reply
+
+    def _store(self, entry, data: bytes) -> None:
+        if entry.datatype == "str":
+            # Strings are not integers, ObjectDictionary.write refuses them; a writable string entry
+            # (setter given) takes the decoded text.
+            if entry.setter is None:
+                self.od.write(entry.index, entry.subindex, 0)  # raises the read-only abort
+            entry.setter(data.decode("utf-8", "replace"))
+            return
+        if len(data) != entry.size_bytes:
+            raise SdoAbort(ABORT_LENGTH, entry.index, entry.subindex,
+                           detail=f"{entry.name} is {entry.size_bytes} bytes, got {len(data)}")
+        self.od.write(entry.index, entry.subindex, entry.decode(data))

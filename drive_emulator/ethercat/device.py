@@ -1,0 +1,161 @@
+"""What one emulated EtherCAT drive is, as data: identity, mailbox, sync managers, PDOs, watchdog.
+
+The single source of truth for the ESI file (esi.py) and the SII EEPROM image (sii.py): both are
+generated from a DeviceDescription, and a description parsed back from the ESI builds the same SII
+(tests/test_ethercat_units.py). The PDOs come from transport/pdo.py, the identity from the emulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from transport import cia402, pdo
+
+# CiA 301 data types: numpy kind → (code, ESI name).
+DATATYPE_BY_KIND = {
+    "<u1": (0x0005, "USINT"), "<i1": (0x0002, "SINT"),
+    "<u2": (0x0006, "UINT"), "<i2": (0x0003, "INT"),
+    "<u4": (0x0007, "UDINT"), "<i4": (0x0004, "DINT"),
+}
+DATATYPE_CODES = {name: code for code, name in DATATYPE_BY_KIND.values()}
+
+OBJECT_NAMES = {
+    cia402.CONTROLWORD: "Controlword",
+    cia402.MODES_OF_OPERATION: "Modes of operation",
+    cia402.TARGET_TORQUE: "Target torque",
+    cia402.TORQUE_OFFSET: "Torque offset",
+    cia402.STATUSWORD: "Statusword",
+    cia402.MODES_OF_OPERATION_DISPLAY: "Modes of operation display",
+    cia402.POSITION_ACTUAL: "Position actual value",
+    cia402.VELOCITY_ACTUAL: "Velocity actual value",
+    cia402.TORQUE_ACTUAL: "Torque actual value",
+    cia402.ERROR_CODE: "Error code",
+}
+
+# SM control bytes (ESC datasheet; SOEM slaveinfo dumps, ethercat.md §2.4).
+SM_CONTROL_MBX_OUT = 0x26  # mailbox, ECAT writes, PDI IRQ
+SM_CONTROL_MBX_IN = 0x22  # mailbox, ECAT reads, PDI IRQ
+SM_CONTROL_OUTPUTS = 0x64  # buffered, ECAT writes, PDI IRQ, watchdog trigger
+SM_CONTROL_INPUTS = 0x20  # buffered, ECAT reads, PDI IRQ
+
+WATCHDOG_DIVIDER = 2498  # 0x0400: (2498 + 2) × 40 ns = 100 µs ticks
+WATCHDOG_TICK_S = (WATCHDOG_DIVIDER + 2) * 40e-9
+
+MAILBOX_COE = 0x0004  # SII word 0x1C bit
+COE_DETAILS_SDO = 0x01  # SDO only: no SDO info, no complete access, PDOs fixed
+
+
+@dataclass(frozen=True)
+class PdoEntry:
+    index: int
+    subindex: int
+    bitlen: int
+    datatype: str  # ESI name (UINT, SINT, ...)
+    name: str
+
+
+@dataclass(frozen=True)
+class Pdo:
+    index: int
+    name: str
+    sm: int
+    entries: tuple[PdoEntry, ...]
+
+    @property
+    def bitlen(self) -> int:
+        return sum(e.bitlen for e in self.entries)
+
+    @property
+    def size(self) -> int:
+        return (self.bitlen + 7) // 8
+
+
+@dataclass(frozen=True)
+class SyncManager:
+    start: int
+    length: int
+    control: int
+    enable: int  # 1 = enabled
+    kind: str  # MBoxOut, MBoxIn, Outputs, Inputs
+
+    @property
+    def sii_type(self) -> int:
+        return {"MBoxOut": 1, "MBoxIn": 2, "Outputs": 3, "Inputs": 4}[self.kind]
+
+
+@dataclass(frozen=True)
+class DeviceDescription:
+    vendor_id: int
+    product_code: int
+    revision: int
+    name: str
+    vendor_name: str = "hil"
+    type_name: str = "HIL-CST"
+    group_type: str = "ServoDrives"
+    group_name: str = "Servo drives"
+    mbx_out: tuple[int, int] = (0x1000, 128)  # SM0 start, size (master → drive)
+    mbx_in: tuple[int, int] = (0x1080, 128)  # SM1 start, size (drive → master)
+    outputs_start: int = 0x1100
+    inputs_start: int = 0x1180
+    rxpdo: Pdo = None
+    txpdo: Pdo = None
+    watchdog_time: int = 1000  # 0x0420 in ticks of WATCHDOG_TICK_S: 100 ms
+    pdi_control: int = 0x0005  # SII word 0 → register 0x0140 (no device emulation: bit 8 clear)
+    coe_details: int = COE_DETAILS_SDO
+    profile: int = 402
+    eeprom_bytes: int = 2048
+    fmmus: tuple[str, ...] = field(default=("Outputs", "Inputs", "MBoxState"))
+
+    @property
+    def outputs_size(self) -> int:
+        return self.rxpdo.size
+
+    @property
+    def inputs_size(self) -> int:
+        return self.txpdo.size
+
+    @property
+    def sync_managers(self) -> tuple[SyncManager, ...]:
+        return (
+            SyncManager(self.mbx_out[0], self.mbx_out[1], SM_CONTROL_MBX_OUT, 1, "MBoxOut"),
+            SyncManager(self.mbx_in[0], self.mbx_in[1], SM_CONTROL_MBX_IN, 1, "MBoxIn"),
+            SyncManager(self.outputs_start, self.outputs_size, SM_CONTROL_OUTPUTS, 1, "Outputs"),
+            SyncManager(self.inputs_start, self.inputs_size, SM_CONTROL_INPUTS, 1, "Inputs"),
+        )
+
+    @property
+    def watchdog_s(self) -> float:
+        return self.watchdog_time * WATCHDOG_TICK_S
+
+
+def _pdo(index: int, name: str, sm: int, entries) -> Pdo:
+    out = []
+    for field_name, kind, obj, sub in entries:
+        code_name = DATATYPE_BY_KIND[np.dtype(kind).str][1]
+        out.append(PdoEntry(obj, sub, np.dtype(kind).itemsize * 8, code_name,
+                            OBJECT_NAMES.get(obj, field_name.replace("_", " ").capitalize())))
+    return Pdo(index, name, sm, tuple(out))
+
+
+def watchdog_ticks(watchdog_s: float) -> int:
+    """0x0420 value for a process-data watchdog time (0 disables it)."""
+    if watchdog_s < 0:
+        raise ValueError(f"watchdog time must be >= 0, got {watchdog_s}")
+    ticks = round(watchdog_s / WATCHDOG_TICK_S)
+    if watchdog_s > 0 and not 1 <= ticks <= 0xFFFF:
+        raise ValueError(f"watchdog time {watchdog_s} s is outside [{WATCHDOG_TICK_S}, "
+                         f"{0xFFFF * WATCHDOG_TICK_S:.3f}] s")
+    return ticks
+
+
+def drive_description(identity: dict, watchdog_s: float = 0.1) -> DeviceDescription:
+    """The CST drive of this project, from the emulator's identity and transport/pdo.py."""
+    return DeviceDescription(
+        vendor_id=int(identity["vendor_id"]), product_code=int(identity["product_code"]),
+        revision=int(identity["revision"]), name=str(identity["name"]),
+        vendor_name=str(identity.get("vendor_name", "hil")),
+        rxpdo=_pdo(pdo.RXPDO_INDEX, "RxPDO CST", 2, pdo.RXPDO_ENTRIES),
+        txpdo=_pdo(pdo.TXPDO_INDEX, "TxPDO CST", 3, pdo.TXPDO_ENTRIES),
+        watchdog_time=watchdog_ticks(watchdog_s))
