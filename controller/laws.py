@@ -299,3 +299,27 @@ def make_law(name: str, model: RigidBodyModel, period_s: float, gains: Mapping, 
     if name == "idc_ndo":
         return IdcNdo(model, period_s, **g, input_delay_steps=input_delay_steps)
     return PpcStdo(model, period_s, **g, input_delay_steps=input_delay_steps)
+
+
+class JointPd:
+    """Decentralised joint PD in torque units with the nominal model's feedforward, for the
+    identification data run: the identified model does not exist yet, and the URDF model (no rotor
+    inertia) makes the M(q)-scaled laws far too soft on the wrist. Gains are joint stiffness
+    kp [N·m/rad] and damping kd [N·m·s/rad]: τ = ID_nominal(q_d, q̇_d, q̈_d) + kp e + kd ė.
+    """
+
+    def __init__(self, model: RigidBodyModel, kp, kd) -> None:
+        self.model = model
+        self.n = model.n
+        self.kp = _gain_vector("identification.kp_nm_rad", kp, self.n)
+        self.kd = _gain_vector("identification.kd_nms_rad", kd, self.n)
+        self.d_hat = np.zeros(self.n)
+
+    def reset(self, q: np.ndarray, qd: np.ndarray) -> None:
+        pass
+
+    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
+        tau = self.model.inverse_dynamics(q_d, qd_d, qdd_d)
+        tau += self.kp * (q_d - q)
+        tau += self.kd * (qd_d - qd)
+        return tau

@@ -55,6 +55,11 @@ class Drive:
         new_state, number = cia402.next_state(self.state, command)
         if number is None:
             return
+        if number == 3 and command == Command.ENABLE_OPERATION:
+            # "Switch on + enable operation" (0x0F) in Ready to switch on: transition 3, then 4
+            # automatically (CiA 402 command coding table, note). The emulator re-evaluates the
+            # controlword only when it changes, so a held 0x0F would otherwise stop in Switched on.
+            new_state = State.OPERATION_ENABLED
         if number == 15:
             self.error_code = 0
             self.warning = False

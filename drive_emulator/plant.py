@@ -116,6 +116,9 @@ class Plant:
             p.resetSimulation(physicsClientId=c)
             p.setGravity(0, 0, -self.config.gravity_mps2, physicsClientId=c)
             p.setTimeStep(self.config.period_s, physicsClientId=c)
+            # The brake is a velocity motor solved by the constraint solver; its default early exit
+            # (residual 1e-7) lets a braked joint creep ~0.5 mrad/s under load. Solve it out.
+            p.setPhysicsEngineParameter(solverResidualThreshold=1e-12, physicsClientId=c)
             self.body = p.loadURDF(path, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                                    physicsClientId=c)
         finally:

@@ -124,6 +124,44 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_identify(args) -> int:
+    from hil.identify import run_identification
+
+    scenario = load_scenario(args.config)
+    out = args.out or scenario.resolve(scenario.section("experiment").get("model_file", "identified.json"))
+
+    def progress(text: str) -> None:
+        if not args.json:
+            print(f"\r{text:<70}", end="", file=sys.stderr, flush=True)
+
+    report = run_identification(scenario, Path(out), log_dir=args.log_dir, progress=progress,
+                                say=(lambda text: None) if args.json else
+                                (lambda text: print(f"\r{text:<70}", file=sys.stderr)))
+    if not args.json:
+        print("", file=sys.stderr)
+    if args.json:
+        print(json.dumps({"base_parameters": report.base_parameters,
+                          "condition_number": report.condition_number,
+                          "validation_nrmse": report.validation_nrmse,
+                          "friction_rel_error": report.friction_rel_error}))
+        return 0
+    n = len(report.validation_nrmse)
+    print(f"model file: {report.model_file}  ({report.wall_s:.0f} s)")
+    print(f"base parameters: {report.base_parameters}, condition number of the data regressor: "
+          f"{report.condition_number:.1f}")
+    print("joint            " + "".join(f"{j + 1:>9}" for j in range(n)))
+    print("fit NRMSE %      " + "".join(f"{100 * v:9.2f}" for v in report.fit_nrmse))
+    print("validation NRMSE %" + "".join(f"{100 * v:9.2f}" for v in report.validation_nrmse)[1:])
+    print("armature kg·m²   " + "".join(f"{v:9.4f}" for v in report.armature_identified))
+    print("  hidden (true)  " + "".join(f"{v:9.4f}" for v in report.armature_true))
+    for key in ("fv1", "fv2", "fc", "fo"):
+        print(f"{key:<4} identified  " + "".join(f"{v:9.4f}" for v in report.friction_identified[key]))
+        print(f"{key:<4} hidden      " + "".join(f"{v:9.4f}" for v in report.friction_true[key]))
+    for violation in report.violations:
+        print(f"physical consistency: {violation}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
@@ -177,6 +215,18 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--json", action="store_true",
                          help='print {"cases": [{"payload_kg", "controller", "rmse_deg", ...}]}')
     compare.set_defaults(func=cmd_compare)
+
+    ident = sub.add_parser(
+        "identify", help="identify the arm's dynamics on the emulated drives (the paper's §3.1)",
+        description="Optimise a Fourier excitation, run it and a validation excitation on the drives with "
+                    "no payload, fit base parameters, armature and friction by least squares, and write "
+                    "the model file the controllers load.")
+    ident.add_argument("config", nargs="?", help=f"scenario TOML (default {DEFAULT_CONFIG.name})")
+    ident.add_argument("--out", type=Path, help="model file (default: [experiment].model_file)")
+    ident.add_argument("--log-dir", type=Path, default=Path("logs"), help="where the data-run logs go")
+    ident.add_argument("--json", action="store_true",
+                       help='print {"base_parameters", "condition_number", "validation_nrmse", "friction_rel_error"}')
+    ident.set_defaults(func=cmd_identify)
     return parser
 
 

@@ -15,7 +15,7 @@ from hil.urdf import movable_joints
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
 
-SECTIONS = {"robot", "transport", "cycle", "experiment", "trajectory", "controllers"}
+SECTIONS = {"robot", "transport", "cycle", "experiment", "trajectory", "controllers", "identification"}
 
 
 class ConfigError(ValueError):

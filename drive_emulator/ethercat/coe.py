@@ -137,7 +137,7 @@ class CoeServer:
                 return None
             return self._abort(index, sub, ABORT_COMMAND)
         except SdoAbort as abort:
-            return self._abort(index, sub, abort.code)
+            return self._abort(abort.index, abort.subindex, abort.code)
         except Exception:  # a bug behind a getter/setter must not take the bus down
             log.exception("drive %s: SDO 0x%04X:%02X failed", self.drive, index, sub)
             return self._abort(index, sub, ABORT_GENERAL)

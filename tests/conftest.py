@@ -1,0 +1,152 @@
+"""Fixtures for the drive-emulator and transport tests (no network beyond ipc://, no GPU)."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+ARM6_DRIVES = REPO / "configs" / "arm6" / "drives.toml"
+ARM6_HOME = (0.0, -0.6, -1.0, 0.0, 1.6, 0.0)  # configs/default.toml [trajectory].home_q_rad
+
+# Seven-joint arms from pybullet_data: (urdf, joint names, flange link).
+ROBOTS = {
+    "panda": ("pybullet_data:franka_panda/panda.urdf",
+              [f"panda_joint{i}" for i in range(1, 8)], "panda_link8"),
+    "iiwa": ("pybullet_data:kuka_iiwa/model.urdf",
+             [f"lbr_iiwa_joint_{i}" for i in range(1, 8)], "lbr_iiwa_link_7"),
+}
+
+
+@pytest.fixture
+def arm6_drives_path() -> Path:
+    return ARM6_DRIVES
+
+
+@pytest.fixture
+def home_q() -> np.ndarray:
+    return np.array(ARM6_HOME)
+
+
+@pytest.fixture
+def arm6_config():
+    """A fresh arm6 EmulatorConfig with measurement noise switched off (exact expectations)."""
+    from drive_emulator.config import NoiseConfig, load_emulator_config
+
+    config = load_emulator_config(ARM6_DRIVES)
+    config.noise = NoiseConfig(seed=1)
+    return config
+
+
+@pytest.fixture
+def make_emulator():
+    """Factory: DriveEmulator(config, initial_q); every emulator made is closed at teardown."""
+    from drive_emulator.emulator import DriveEmulator
+
+    made = []
+
+    def make(config, initial_q=ARM6_HOME):
+        emulator = DriveEmulator(config, initial_q=None if initial_q is None else np.asarray(initial_q, float))
+        made.append(emulator)
+        return emulator
+
+    yield make
+    for emulator in made:
+        emulator.close()
+
+
+@pytest.fixture
+def emulator(arm6_config, make_emulator):
+    """A noise-free arm6 emulator at the home pose."""
+    return make_emulator(arm6_config)
+
+
+@pytest.fixture
+def robot_config_path(tmp_path):
+    """Factory: write a small emulator TOML for a pybullet_data arm ("panda", "iiwa") → its path."""
+
+    def write(robot: str, payload_kg: float = 0.0, **extra) -> Path:
+        urdf, joints, flange = ROBOTS[robot]
+        lines = [f'urdf = "{urdf}"', f'flange_link = "{flange}"']
+        lines += [f"{key} = {value}" for key, value in extra.items()]
+        lines += ["[payload]", f"mass_kg = {payload_kg}", "com_m = [0.01, -0.02, 0.06]",
+                  "[noise]", "seed = 3"]
+        for i, joint in enumerate(joints):
+            lines += ["[[drive]]", f'joint = "{joint}"', "gear_ratio = 100.0",
+                      f"rotor_inertia_kgm2 = {1e-5 * (1 + i % 3)}", "encoder_counts_per_rev = 65536",
+                      "rated_torque_mnm = 900", "max_torque_permille = 3000"]
+        path = tmp_path / f"{robot}.toml"
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+    return write
+
+
+@pytest.fixture
+def ipc_dir():
+    """A short directory for ipc:// endpoints (socket paths are limited to ~107 characters)."""
+    path = tempfile.mkdtemp(prefix="hilt-", dir="/tmp")
+    yield Path(path)
+    shutil.rmtree(path, ignore_errors=True)
+
+
+@pytest.fixture
+def start_server(ipc_dir, make_emulator, arm6_config):
+    """Factory: a real ZmqServer serving in a thread on ipc://; → (server, endpoint).
+
+    Stopped, joined and closed at teardown (a server thread that died fails the test).
+    """
+    from drive_emulator.zmq_server import ZmqServer
+
+    started = []
+
+    def start(config=None, clock="lockstep", initial_q=ARM6_HOME, name="emu"):
+        emulator = make_emulator(config if config is not None else arm6_config, initial_q)
+        endpoint = f"ipc://{ipc_dir}/{name}.sock"
+        server = ZmqServer(emulator, endpoint, clock=clock)
+        failure = []
+
+        def run():
+            try:
+                server.serve()
+            except BaseException as error:  # noqa: BLE001 - reported at teardown
+                failure.append(error)
+
+        thread = threading.Thread(target=run, name=f"zmq-server-{name}", daemon=True)
+        thread.start()
+        started.append((server, thread, failure))
+        return server, endpoint
+
+    yield start
+    for server, thread, failure in started:
+        server.stop()
+        thread.join(timeout=5)
+        alive = thread.is_alive()
+        if not alive:
+            server.close()
+        assert not alive, "server thread did not stop"
+        assert not failure, f"server thread crashed: {failure!r}"
+
+
+@pytest.fixture
+def dealer():
+    """Factory: a raw DEALER socket connected to an endpoint; closed at teardown."""
+    import zmq
+
+    sockets = []
+
+    def connect(endpoint: str):
+        socket = zmq.Context.instance().socket(zmq.DEALER)
+        socket.setsockopt(zmq.LINGER, 0)
+        socket.connect(endpoint)
+        sockets.append(socket)
+        return socket
+
+    yield connect
+    for socket in sockets:
+        socket.close(linger=0)
