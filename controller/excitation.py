@@ -27,7 +27,9 @@ signal-to-noise), and q0 is placed inside the remaining slack of the position ra
 q0 = lo + (hi − lo)·sigmoid(p_i). The cost is log cond(W_b) of the stacked base regressor
 (inertial + armature + friction columns that are estimated, :mod:`controller.identification`) on a
 coarse grid of ``cost_samples`` points over one period. A few random starts are evaluated, the best
-ones refined with L-BFGS-B (finite-difference gradient), within a wall-clock budget.
+ones refined with L-BFGS-B (finite-difference gradient; a refinement stops when the best cond has
+improved by < 0.1 % over ``stall_iterations`` iterations — cond is a min-max of singular values, so
+its minimum sits on a kink where L-BFGS line searches stall), within a wall-clock budget.
 """
 
 from __future__ import annotations
@@ -209,6 +211,27 @@ class FourierExcitation:
         if bad:
             raise ValueError("excitation violates limits: " + "; ".join(bad))
 
+    @classmethod
+    def random(
+        cls,
+        limits: ExcitationLimits,
+        harmonics: int = 5,
+        base_frequency_hz: float = 0.1,
+        periods: int = 1,
+        seed: int = 0,
+        joint_names: list[str] | None = None,
+    ) -> "FourierExcitation":
+        """A random (not optimised) excitation, at rest at both ends, scaled to touch ``limits``
+        (e.g. a validation trajectory different from the identification one)."""
+        rng = np.random.default_rng(seed)
+        n, H = limits.n, int(harmonics)
+        x = rng.normal(size=(n, 2 * (H - 1) + 1))
+        x[:, -1] = rng.normal(scale=0.5, size=n)
+        tf = np.linspace(0, 1 / base_frequency_hz, 20 * _FINE_POINTS_PER_PERIOD, endpoint=False)
+        a, b, q0 = _feasible_coefficients(x.ravel(), limits, H, base_frequency_hz,
+                                          _fourier_basis(tf, H, base_frequency_hz))
+        return cls(a, b, q0, base_frequency_hz, periods, joint_names, meta={"random_seed": seed})
+
     def to_dict(self) -> dict[str, Any]:
         return {"a": self.a.tolist(), "b": self.b.tolist(), "q0": self.q0.tolist(),
                 "base_frequency_hz": self.base_frequency_hz, "periods": self.periods,
@@ -246,6 +269,43 @@ class _Budget(Exception):
     pass
 
 
+class _Stall(Exception):
+    pass
+
+
+def _fourier_basis(t: np.ndarray, H: int, f: float):
+    ph = 2 * np.pi * f * np.outer(t, np.arange(1, H + 1))
+    return np.sin(ph), np.cos(ph)
+
+
+def _feasible_coefficients(x, lim: ExcitationLimits, H: int, f: float, basis):
+    """Optimisation variables → (a, b, q0) at rest at both ends and inside ``lim`` (module docstring):
+    per joint x = [a_2..a_H, b_2..b_H, p]."""
+    n = lim.n
+    w = 2 * np.pi * f
+    l = np.arange(1, H + 1)
+    X = np.asarray(x, dtype=float).reshape(n, 2 * (H - 1) + 1)
+    a = np.zeros((n, H)); b = np.zeros((n, H))
+    a[:, 1:] = X[:, : H - 1]
+    b[:, 1:] = X[:, H - 1 : 2 * (H - 1)]
+    a[:, 0] = -a[:, 1:].sum(axis=1)
+    b[:, 0] = -(b[:, 1:] * l[1:]).sum(axis=1)
+    s, c = basis
+    e = s @ (a / (w * l)).T - c @ (b / (w * l)).T
+    v = c @ a.T + s @ b.T
+    acc = -s @ (a * w * l).T + c @ (b * w * l).T
+    span = np.maximum(e.max(axis=0) - e.min(axis=0), 1e-300)
+    vm = np.maximum(np.abs(v).max(axis=0), 1e-300)
+    am = np.maximum(np.abs(acc).max(axis=0), 1e-300)
+    k = np.minimum.reduce([(lim.q_max - lim.q_min) / span, lim.qd_max / vm, lim.qdd_max / am])
+    k *= 1.0 - 1e-9
+    a *= k[:, None]; b *= k[:, None]
+    lo = lim.q_min - k * e.min(axis=0)
+    hi = lim.q_max - k * e.max(axis=0)
+    q0 = lo + (hi - lo) / (1.0 + np.exp(-X[:, -1]))
+    return a, b, q0
+
+
 class _Problem:
     def __init__(self, pm, base, limits, H, f, cost_samples):
         self.pm, self.base, self.lim, self.H, self.f = pm, base, limits, H, f
@@ -263,36 +323,14 @@ class _Problem:
         self.nx = self.n * (2 * (H - 1) + 1)
 
     def _basis(self, t):
-        ph = self.w * np.outer(t, self.l)
-        return np.sin(ph), np.cos(ph)
+        return _fourier_basis(t, self.H, self.f)
 
-    def coefficients(self, x):
-        """x → feasible (a, b, q0)."""
-        n, H, l, w = self.n, self.H, self.l, self.w
-        X = x.reshape(n, 2 * (H - 1) + 1)
-        a = np.zeros((n, H)); b = np.zeros((n, H))
-        a[:, 1:] = X[:, : H - 1]
-        b[:, 1:] = X[:, H - 1 : 2 * (H - 1)]
-        a[:, 0] = -a[:, 1:].sum(axis=1)
-        b[:, 0] = -(b[:, 1:] * l[1:]).sum(axis=1)
-        s, c = self.fine
-        e = s @ (a / (w * l)).T - c @ (b / (w * l)).T
-        v = c @ a.T + s @ b.T
-        acc = -s @ (a * w * l).T + c @ (b * w * l).T
-        span = np.maximum(e.max(axis=0) - e.min(axis=0), 1e-300)
-        vm = np.maximum(np.abs(v).max(axis=0), 1e-300)
-        am = np.maximum(np.abs(acc).max(axis=0), 1e-300)
-        lim = self.lim
-        k = np.minimum.reduce([(lim.q_max - lim.q_min) / span, lim.qd_max / vm, lim.qdd_max / am])
-        k *= 1.0 - 1e-9
-        a *= k[:, None]; b *= k[:, None]
-        lo = lim.q_min - k * e.min(axis=0)
-        hi = lim.q_max - k * e.max(axis=0)
-        q0 = lo + (hi - lo) / (1.0 + np.exp(-X[:, -1]))
-        return a, b, q0
+    def coefficients(self, x, basis=None):
+        """x → feasible (a, b, q0); limits evaluated on ``basis`` (default: the fine grid)."""
+        return _feasible_coefficients(x, self.lim, self.H, self.f, self.fine if basis is None else basis)
 
-    def cond(self, x):
-        a, b, q0 = self.coefficients(x)
+    def cond(self, x, coefficients=None):
+        a, b, q0 = self.coefficients(x) if coefficients is None else coefficients
         w, l = self.w, self.l
         s, c = self.coarse
         q = q0 + s @ (a / (w * l)).T - c @ (b / (w * l)).T
@@ -315,8 +353,9 @@ def optimise_excitation(
     base: BaseParameterSet | None = None,
     random_starts: int = 16,
     refine: int = 2,
-    max_iterations: int = 60,
-    time_budget_s: float = 30.0,
+    max_iterations: int = 100,
+    time_budget_s: float = 20.0,
+    stall_iterations: int = 5,
     cost_samples: int = 200,
     progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> FourierExcitation:
@@ -366,17 +405,30 @@ def optimise_excitation(
             starts.sort(key=lambda z: z[0])
             state["stage"] = "refine"
             for k, (_, x) in enumerate(starts[: max(refine, 0)]):
+                hist = [best["cond"]]
+
                 def cb(xk):
                     state["iter"] += 1
+                    hist.append(best["cond"])
                     report(float(best["cond"]))
-                optimize.minimize(cost, x, method="L-BFGS-B", callback=cb,
-                                  options={"maxiter": max_iterations, "eps": 1e-5})
+                    if len(hist) > stall_iterations and hist[-1] > hist[-1 - stall_iterations] * (1 - 1e-3):
+                        raise _Stall
+
+                try:
+                    optimize.minimize(cost, x, method="L-BFGS-B", callback=cb,
+                                      options={"maxiter": max_iterations, "eps": 1e-6, "maxls": 10})
+                except _Stall:
+                    pass
         except _Budget:
             state["stage"] = "budget"
-        a, b, q0 = prob.coefficients(best["x"])
+        # final scaling on a 20× finer grid (the optimisation grid can miss a peak by ~1e-5)
+        tf = np.linspace(0, 1 / base_frequency_hz, 20 * _FINE_POINTS_PER_PERIOD, endpoint=False)
+        a, b, q0 = prob.coefficients(best["x"], prob._basis(tf))
+        best["cond"] = prob.cond(None, (a, b, q0))
     elapsed = time.perf_counter() - t0
     exc = FourierExcitation(a, b, q0, base_frequency_hz, periods, joint_names(pm),
-                            meta={"condition_number": float(best["cond"]), "evaluations": state["evals"],
+                            meta={"condition_number": float(best["cond"]), "cond": float(best["cond"]),
+                                  "evaluations": state["evals"],
                                   "elapsed_s": elapsed, "seed": seed, "cost_samples": cost_samples,
                                   "harmonics": harmonics, "stopped_by": state["stage"]})
     exc.check_limits(limits)

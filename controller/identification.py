@@ -43,19 +43,30 @@ exactly τ = Y_b·β_b. Set ``weak_tolerance=0`` to estimate all of them.
 
 Measured data (:func:`process_samples`), as practice has it (control.md §3.4): t, q (encoder,
 quantised), optionally q̇ (drive velocity), τ (per-mille torque: quantised, noisy) at 1 kHz →
-zero-phase Butterworth low-pass (sosfiltfilt) of q, q̇ and τ with the same filter → q̇, q̈ by central
-differences of filtered q (np.gradient, second order) → trim filter edges → decimate (the low-pass
-is the anti-alias filter) → per joint, drop the rows (samples of THAT joint's torque equation;
-friction of joint j only enters row j) where |q̇_j| < threshold or q̇_j changes sign within a guard
-time (the sign of q̇ is ambiguous there and the filtered τ smears the Coulomb step; P10).
+zero-phase Butterworth low-pass (4th order, sosfiltfilt, 15 Hz) of q, q̇ and τ with the same filter
+→ q̇, q̈ by central differences of the filtered q (np.gradient, 2nd order; or filtered drive q̇) →
+trim 0.5 s at both ends → decimate to 100 Hz (the low-pass is the anti-alias filter) → per joint,
+drop the rows (samples of THAT joint's torque equation; friction of joint j only enters row j)
+where |q̇_j| < 0.05 rad/s or q̇_j changes sign within 20 ms (sign ambiguity, control.md P10).
+"Parallel filtering" of the two sign columns: sign(q̇) and sign(q̇)·q̇² are built at the full rate
+and passed through the same zero-phase filter as τ before decimation, because the filtered τ holds
+a filtered Coulomb step, not a step (the other columns are smooth functions of a ≤ 0.5 Hz motion,
+on which the 15 Hz filter is the identity). ``ProcessingOptions.exact()`` skips all of this for
+exact synthetic states.
 
-Estimation (:func:`identify`): on the non-weak base columns, OLS, then WLS with per-joint weights 1/σ_j, σ_j² = ‖ρ_j‖²/(N_j − r·N_j/N)
-from the OLS residuals ρ_j (Gautier & Poignet 2001); parameter standard deviations from
-σ²(WᵀW)⁻¹ of the weighted problem. Excitations that leave the base regressor rank-deficient are
-refused (ValueError naming joints/parameters). Consistency (:func:`check_consistency`):
-π_s reconstructed from β_b and the nominal URDF, then per link mass > 0, pseudo-inertia ≻ 0,
-principal central moments > 0 and triangle inequalities; armature ≥ 0, fv1, fc ≥ 0 where
-identified. Violations are reported in ``IdentificationResult.violations``, never corrected.
+Sign smoothing. The friction model's sign() is exact (0) or tanh(q̇/v); ``identify`` takes v or,
+by default, "auto": the candidate of ``SIGN_VELOCITY_CANDIDATES`` with the smallest OLS residual
+over all rows (the slow ones are where it shows). The emulated drives use tanh(q̇/0.01); the scan
+finds 0.01 from data. The same v is used in the final regressor and in the identified model.
+
+Estimation (:func:`identify`): on the non-weak base columns, OLS, then WLS with per-joint weights
+1/σ_j, σ_j² = ‖ρ_j‖²/(N_j − r·N_j/N) from the OLS residuals ρ_j (Gautier & Poignet 2001); parameter
+standard deviations from s²(AᵀA)⁻¹ of the weighted problem. Excitations that leave the base
+regressor rank-deficient are refused (ValueError naming joints/parameters, rank found/expected).
+Consistency (:func:`check_consistency`): π_s reconstructed from β_b with the dependent parameters
+from the nominal URDF (π1 = β_b − β·π2), then per link mass > 0, pseudo-inertia ≻ 0, principal
+central moments > 0 and triangle inequalities; armature ≥ 0, fv1, fc ≥ 0 where estimated.
+Violations are reported in ``IdentificationResult.violations``, never corrected.
 """
 
 from __future__ import annotations
@@ -90,6 +101,9 @@ __all__ = [
     "ProcessedData",
     "process_samples",
     "check_excitation",
+    "DATA_RANK_TOLERANCE",
+    "SIGN_VELOCITY_CANDIDATES",
+    "predict_processed",
     "IdentificationResult",
     "identify",
     "check_consistency",
@@ -481,12 +495,14 @@ def compute_base_parameters(
 @dataclass
 class MeasuredSamples:
     """One recorded run: t (N,), q (N × n) [rad], tau (N × n) [N·m], optional qd (N × n) [rad/s]
-    (drive-reported velocity: used for the friction sign / slow-sample selection)."""
+    (drive-reported velocity) and qdd (exact accelerations: only for ``ProcessingOptions.exact()``,
+    i.e. synthetic noise-free states)."""
 
     t: np.ndarray
     q: np.ndarray
     tau: np.ndarray
     qd: np.ndarray | None = None
+    qdd: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.t = np.asarray(self.t, dtype=float).reshape(-1)
@@ -495,41 +511,65 @@ class MeasuredSamples:
         N = self.t.size
         if self.q.shape[0] != N or self.tau.shape != self.q.shape:
             raise ValueError(f"MeasuredSamples: t {self.t.shape}, q {self.q.shape}, tau {self.tau.shape} inconsistent")
-        if self.qd is not None:
-            self.qd = np.atleast_2d(np.asarray(self.qd, dtype=float))
-            if self.qd.shape != self.q.shape:
-                raise ValueError(f"MeasuredSamples: qd {self.qd.shape} != q {self.q.shape}")
+        for k in ("qd", "qdd"):
+            v = getattr(self, k)
+            if v is not None:
+                v = np.atleast_2d(np.asarray(v, dtype=float))
+                if v.shape != self.q.shape:
+                    raise ValueError(f"MeasuredSamples: {k} {v.shape} != q {self.q.shape}")
+                setattr(self, k, v)
 
 
 @dataclass
 class ProcessingOptions:
     """Filtering / selection settings (defaults for 1 kHz data and a 0.1 Hz, 5-harmonic excitation)."""
 
-    cutoff_hz: float = 15.0  # Butterworth cut-off (q, q̇, τ alike); ≫ 0.5 Hz top harmonic
+    cutoff_hz: float | None = 15.0  # Butterworth cut-off (q, q̇, τ alike); ≫ 0.5 Hz top harmonic; None: no filter
     filter_order: int = 4  # per pass (sosfiltfilt doubles it, zero phase)
-    decimate_to_hz: float = 100.0  # after filtering (≥ 2·cutoff)
+    decimate_to_hz: float | None = 100.0  # after filtering (≥ 2·cutoff); None: keep every sample
     trim_s: float = 0.5  # dropped at both ends (filter transients)
     velocity_threshold_rad_s: float = 0.05  # rows with |q̇_j| below are dropped for joint j
-    sign_guard_s: float | None = None  # rows within this time of a q̇_j sign change are dropped; None → 1.5/cutoff
-    velocity_source: str = "position"  # "position": q̇ = d/dt filtered q; "measured": filtered drive q̇
+    sign_guard_s: float = 0.02  # ... and rows within this time of a q̇_j sign change
+    velocity_source: str = "position"  # "position": q̇ = d/dt filtered q; "measured": filtered drive q̇;
+    #                                    "given": samples.qd and samples.qdd as they are (exact states)
 
-    def guard_s(self) -> float:
-        return 1.5 / self.cutoff_hz if self.sign_guard_s is None else float(self.sign_guard_s)
+    @classmethod
+    def exact(cls, velocity_threshold_rad_s: float = 0.0) -> "ProcessingOptions":
+        """No filtering, differentiation, trimming or decimation: for exact synthetic states
+        (samples with qd and qdd). Rows with |q̇_j| < threshold are still dropped."""
+        return cls(cutoff_hz=None, decimate_to_hz=None, trim_s=0.0, sign_guard_s=0.0,
+                   velocity_threshold_rad_s=velocity_threshold_rad_s, velocity_source="given")
 
 
 @dataclass
 class ProcessedData:
-    """Filtered, differentiated, decimated data; ``keep`` (N × n) marks the rows used for joint j."""
+    """Filtered, differentiated, decimated data (rows ``idx`` of the full-rate run).
+
+    ``keep`` (N × n) marks the rows used for joint j in fitting. ``qd_full`` (full rate, filtered)
+    and ``sos`` are kept so that the friction-sign columns can be built at full rate and passed
+    through the same zero-phase filter as τ ("parallel filtering": the filtered torque contains the
+    filtered Coulomb step, not the step itself).
+    """
 
     t: np.ndarray
     q: np.ndarray
     qd: np.ndarray
     qdd: np.ndarray
     tau: np.ndarray
-    sign_qd: np.ndarray  # sign used in the friction columns
     keep: np.ndarray
+    idx: np.ndarray
+    qd_full: np.ndarray
+    sos: np.ndarray | None
     ptp_q: np.ndarray  # per-joint peak-to-peak position of the raw run [rad]
     max_abs_qd: np.ndarray  # per-joint max |q̇| after filtering [rad/s]
+
+    def sign_columns(self, sign_velocity_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Parallel-filtered (s, s·q̇²) at the decimated rows, s = sign(q̇) or tanh(q̇/v)."""
+        s = _sign(self.qd_full, sign_velocity_rad_s)
+        both = np.concatenate([s, s * self.qd_full**2], axis=1)
+        f = (both if self.sos is None else signal.sosfiltfilt(self.sos, both, axis=0))[self.idx]
+        n = self.q.shape[1]
+        return f[:, :n], f[:, n:]
 
 
 def process_samples(samples: MeasuredSamples, options: ProcessingOptions | None = None) -> ProcessedData:
@@ -546,52 +586,53 @@ def process_samples(samples: MeasuredSamples, options: ProcessingOptions | None 
             "resample or split the run first"
         )
     fs = 1.0 / dt
-    if not (0 < o.cutoff_hz < 0.5 * fs):
-        raise ValueError(f"cutoff_hz = {o.cutoff_hz} must be in (0, {0.5 * fs}) for {fs:g} Hz data")
-    sos = signal.butter(o.filter_order, o.cutoff_hz, btype="low", fs=fs, output="sos")
-    filt = lambda x: signal.sosfiltfilt(sos, x, axis=0)  # noqa: E731
+    if o.cutoff_hz is None:
+        sos = None
+        filt = lambda x: x  # noqa: E731
+    else:
+        if not (0 < o.cutoff_hz < 0.5 * fs):
+            raise ValueError(f"cutoff_hz = {o.cutoff_hz} must be in (0, {0.5 * fs}) for {fs:g} Hz data")
+        if o.decimate_to_hz is not None and o.decimate_to_hz < 2 * o.cutoff_hz:
+            raise ValueError(f"decimate_to_hz = {o.decimate_to_hz} < 2·cutoff_hz = {2 * o.cutoff_hz}: aliasing")
+        sos = signal.butter(o.filter_order, o.cutoff_hz, btype="low", fs=fs, output="sos")
+        filt = lambda x: signal.sosfiltfilt(sos, x, axis=0)  # noqa: E731
     q_f = filt(samples.q)
     tau_f = filt(samples.tau)
-    qd_pos = np.gradient(q_f, dt, axis=0, edge_order=2)
-    qd_meas = filt(samples.qd) if samples.qd is not None else None
-    if o.velocity_source == "position":
-        qd = qd_pos
+    qdd = None
+    if o.velocity_source == "given":
+        if samples.qd is None or samples.qdd is None:
+            raise ValueError("velocity_source='given' needs samples with qd and qdd")
+        qd, qdd = filt(samples.qd), filt(samples.qdd)
+    elif o.velocity_source == "position":
+        qd = np.gradient(q_f, dt, axis=0, edge_order=2)
     elif o.velocity_source == "measured":
-        if qd_meas is None:
+        if samples.qd is None:
             raise ValueError("velocity_source='measured' but the samples carry no qd")
-        qd = qd_meas
+        qd = filt(samples.qd)
     else:
-        raise ValueError(f"velocity_source = {o.velocity_source!r}: expected 'position' or 'measured'")
-    qdd = np.gradient(qd, dt, axis=0, edge_order=2)
-    v_sel = qd_meas if qd_meas is not None else qd
+        raise ValueError(f"velocity_source = {o.velocity_source!r}: expected 'position', 'measured' or 'given'")
+    if qdd is None:
+        qdd = np.gradient(qd, dt, axis=0, edge_order=2)
     # rows near a sign change of q̇_j: dilate the sign-change instants by the guard time
-    sgn = np.sign(v_sel)
-    change = np.zeros_like(sgn, dtype=bool)
+    sgn = np.sign(qd)
+    change = np.zeros(sgn.shape, dtype=bool)
     change[1:] = sgn[1:] != sgn[:-1]
-    g = int(round(o.guard_s() * fs))
+    g = int(round(o.sign_guard_s * fs))
     if g > 0:
         kern = np.ones(2 * g + 1)
-        near = np.stack([np.convolve(change[:, j].astype(float), kern, mode="same") > 0 for j in range(sgn.shape[1])], axis=1)
+        near = np.stack([np.convolve(change[:, j].astype(float), kern, mode="same") > 0.5
+                         for j in range(sgn.shape[1])], axis=1)
     else:
         near = change
-    keep = (np.abs(v_sel) >= o.velocity_threshold_rad_s) & ~near
-    # trim + decimate
+    keep = (np.abs(qd) >= o.velocity_threshold_rad_s) & ~near
     nt = int(round(o.trim_s * fs))
-    step = max(1, int(np.floor(fs / o.decimate_to_hz)))
-    if o.decimate_to_hz < 2 * o.cutoff_hz:
-        raise ValueError(f"decimate_to_hz = {o.decimate_to_hz} < 2·cutoff_hz = {2 * o.cutoff_hz}: aliasing")
+    step = 1 if o.decimate_to_hz is None else max(1, int(np.floor(fs / o.decimate_to_hz)))
     idx = np.arange(nt, t.size - nt, step)
     if idx.size < 2:
         raise ValueError(f"run of {t.size} samples is too short for trim_s = {o.trim_s}")
     return ProcessedData(
-        t=t[idx],
-        q=q_f[idx],
-        qd=qd[idx],
-        qdd=qdd[idx],
-        tau=tau_f[idx],
-        sign_qd=np.sign(v_sel[idx]),
-        keep=keep[idx],
-        ptp_q=np.ptp(samples.q, axis=0),
+        t=t[idx], q=q_f[idx], qd=qd[idx], qdd=qdd[idx], tau=tau_f[idx], keep=keep[idx], idx=idx,
+        qd_full=qd, sos=sos, ptp_q=np.ptp(samples.q, axis=0),
         max_abs_qd=np.abs(qd[nt : t.size - nt]).max(axis=0),
     )
 
@@ -599,49 +640,45 @@ def process_samples(samples: MeasuredSamples, options: ProcessingOptions | None 
 # ----------------------------------------------------------------------------------------------
 # excitation check
 # ----------------------------------------------------------------------------------------------
-_DATA_RANK_TOL = 1e-8  # relative singular value of the column-normalised data base regressor
+DATA_RANK_TOLERANCE = 1e-8  # relative pivot of the column-normalised data regressor
 
 
 def check_excitation(
-    W_base: np.ndarray,
-    base: BaseParameterSet,
+    W: np.ndarray,
+    names: Sequence[str],
     joint_motion: Sequence[tuple[str, float, float, int]] | None = None,
+    note: str = "",
 ) -> float:
-    """Raise ValueError if the data base regressor (rows used) is rank-deficient vs. ``base``.
+    """Raise ValueError if the data regressor W (rows used × estimated base columns ``names``) is
+    rank-deficient. Returns its condition number (unscaled).
 
-    ``joint_motion``: per joint (name, peak-to-peak q [rad], max |q̇| [rad/s], rows kept), used to
-    name joints that do not move. Returns the condition number of W_base (unscaled).
+    Rank: pivoted QR of the column-normalised W, pivots > ``DATA_RANK_TOLERANCE``·|R11| (an idle
+    joint gives exactly zero columns: its armature/friction and the rows of its torque equation
+    are gone). ``joint_motion``: per joint (name, peak-to-peak q [rad], max |q̇| [rad/s], rows
+    kept) to name the joints that do not move.
     """
-    r = base.rank
-    norms = np.linalg.norm(W_base, axis=0)
-    ok = norms > 0
-    Ws = W_base[:, ok] / norms[ok] if ok.any() else W_base
-    if Ws.shape[0] >= r and ok.all():
-        _, R, P = sla.qr(Ws, mode="economic", pivoting=True)
+    r = len(names)
+    norms = np.linalg.norm(W, axis=0)
+    nz = np.flatnonzero(norms > 0)
+    bad = [names[i] for i in np.flatnonzero(norms == 0)]
+    rank = 0
+    if nz.size:
+        _, R, P = sla.qr(W[:, nz] / norms[nz], mode="economic", pivoting=True)
         piv = np.abs(np.diag(R))
-        rank = int(np.sum(piv > _DATA_RANK_TOL * piv[0]))
-        bad = [base.names[i] for i in P[rank:]]
-    else:
-        rank = int(np.linalg.matrix_rank(Ws, tol=_DATA_RANK_TOL * np.linalg.norm(Ws, 2))) if Ws.size else 0
-        bad = [base.names[i] for i in np.flatnonzero(~ok)]
-        if ok.any() and Ws.shape[0] >= Ws.shape[1]:
-            _, R, P = sla.qr(Ws, mode="economic", pivoting=True)
-            piv = np.abs(np.diag(R))
-            rk = int(np.sum(piv > _DATA_RANK_TOL * piv[0]))
-            okidx = np.flatnonzero(ok)
-            bad += [base.names[okidx[i]] for i in P[rk:]]
+        rank = int(np.sum(piv > DATA_RANK_TOLERANCE * piv[0]))
+        bad += [names[nz[i]] for i in P[rank:]]
     if rank < r:
-        still = ""
+        idle = ""
         if joint_motion is not None:
-            idle = [f"{nm} (peak-to-peak {p:.3g} rad, max |qd| {v:.3g} rad/s, {k} rows kept)"
-                    for nm, p, v, k in joint_motion if k == 0 or v < 1e-3]
-            if idle:
-                still = "; joints that do not move: " + ", ".join(idle)
+            still = [f"{nm} (peak-to-peak {p:.3g} rad, max |qd| {v:.3g} rad/s, {k} rows kept)"
+                     for nm, p, v, k in joint_motion if k == 0]
+            if still:
+                idle = "; joints that do not move: " + ", ".join(still)
         raise ValueError(
-            f"excitation leaves the base regressor rank-deficient: rank {rank} found, {r} expected; "
-            f"unidentifiable base parameters: {', '.join(bad)}{still}"
+            f"excitation leaves the base regressor rank-deficient: rank {rank} found, {r} expected{note}; "
+            f"unidentifiable base parameters: {', '.join(bad)}{idle}"
         )
-    s = np.linalg.svd(W_base, compute_uv=False)
+    s = np.linalg.svd(W, compute_uv=False)
     return float(s[0] / s[-1])
 
 
@@ -656,12 +693,13 @@ def nrmse(err: np.ndarray, ref: np.ndarray) -> float:
 
 @dataclass
 class IdentificationResult:
-    """Outcome of :func:`identify`. Arrays over base parameters follow ``base.names``."""
+    """Outcome of :func:`identify`. Arrays over base parameters follow ``base.names``; weak base
+    parameters carry their nominal value, a NaN standard deviation, and are not in the fits."""
 
     joint_names: list[str]
     link_names: list[str]
     base: BaseParameterSet
-    base_values: np.ndarray  # the estimate (WLS)
+    base_values: np.ndarray  # the estimate (WLS; weak ones nominal)
     ols_values: np.ndarray
     wls_values: np.ndarray
     base_std: np.ndarray  # WLS standard deviation per base parameter
@@ -669,11 +707,12 @@ class IdentificationResult:
     fit_nrmse_ols: np.ndarray
     fit_nrmse_wls: np.ndarray
     rows_used: np.ndarray  # per joint
-    condition_number: float  # of the unweighted data base regressor
+    condition_number: float  # of the unweighted data regressor (estimated base columns)
     condition_number_scaled: float  # same with unit-norm columns
     standard_parameters: np.ndarray  # π_s reconstructed (dependent ones from the nominal URDF)
     pin_model_nominal: pin.Model
     sign_velocity_rad_s: float = 0.0
+    sign_velocity_scan: dict[float, float] = field(default_factory=dict)  # candidate → fit cost
     consistency: list[dict] = field(default_factory=list)
     violations: list[str] = field(default_factory=list)
     validation_nrmse: np.ndarray | None = None
@@ -695,50 +734,80 @@ class IdentificationResult:
     @property
     def friction(self) -> FrictionModel:
         n = len(self.joint_names)
-        v = np.concatenate([self.standard_parameters[PARAMS_PER_JOINT * j + 11 : PARAMS_PER_JOINT * j + 15] for j in range(n)])
+        v = np.concatenate([self.standard_parameters[PARAMS_PER_JOINT * j + 11 : PARAMS_PER_JOINT * j + 15]
+                            for j in range(n)])
         return FrictionModel.from_vector(v, self.sign_velocity_rad_s)
 
     def relative_std_percent(self) -> np.ndarray:
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):
             return 100.0 * self.base_std / np.abs(self.base_values)
+
+    def fit_summary(self) -> dict:
+        """JSON-able summary of the fit (for the model file)."""
+        return {
+            "base_parameter_count": self.base.rank,
+            "estimated_parameter_count": int(self.base.estimated.size),
+            "weak_parameters_fixed_at_nominal": [self.base.names[i] for i in np.flatnonzero(self.base.weak)],
+            "rank_tolerance": self.base.tolerance,
+            "condition_number": self.condition_number,
+            "condition_number_scaled": self.condition_number_scaled,
+            "rows_used": [int(x) for x in self.rows_used],
+            "sigma_joint_Nm": [float(x) for x in self.sigma_joint],
+            "nrmse_ols": [float(x) for x in self.fit_nrmse_ols],
+            "nrmse_wls": [float(x) for x in self.fit_nrmse_wls],
+            "sign_velocity_rad_s": self.sign_velocity_rad_s,
+            "sign_velocity_scan": {repr(k): float(v) for k, v in self.sign_velocity_scan.items()},
+            "violations": list(self.violations),
+            "processing": None if self.options is None else dict(self.options.__dict__),
+        }
 
     def to_pin_model(self) -> pin.Model:
         return _pin_model_with(self.pin_model_nominal, self.standard_parameters)
 
     def to_model(self):
-        """RigidBodyModel with the identified inertias, armature and friction: τ = Y_s·π_s."""
+        """RigidBodyModel with the identified inertias, armature and friction: τ = Y_s·π_s = Y_b·β_b."""
         from .model import RigidBodyModel
 
         return RigidBodyModel(self.to_pin_model(), self.friction)
 
     def summary(self) -> str:
         lines = [
-            f"base parameters: {self.base.rank} (tolerance {self.base.tolerance:g}), cond {self.condition_number:.4g} "
-            f"(column-scaled {self.condition_number_scaled:.4g})",
-            "joint  rows   sigma[Nm]  NRMSE_OLS  NRMSE_WLS",
+            f"base parameters: {self.base.rank} (rank tolerance {self.base.tolerance:.3g}), "
+            f"{self.base.estimated.size} estimated; cond {self.condition_number:.4g} "
+            f"(column-scaled {self.condition_number_scaled:.4g}); sign smoothing {self.sign_velocity_rad_s:g} rad/s",
+            "joint   rows  sigma[Nm]  NRMSE_OLS  NRMSE_WLS",
         ]
         for j, jn in enumerate(self.joint_names):
-            lines.append(f"{jn:6s} {self.rows_used[j]:5d}  {self.sigma_joint[j]:9.4g}  {self.fit_nrmse_ols[j]:9.4g}  {self.fit_nrmse_wls[j]:9.4g}")
+            lines.append(f"{jn:6s} {self.rows_used[j]:5d}  {self.sigma_joint[j]:9.4g}  "
+                         f"{self.fit_nrmse_ols[j]:9.4g}  {self.fit_nrmse_wls[j]:9.4g}")
         rs = self.relative_std_percent()
         for i, nm in enumerate(self.base.combination_strings()):
-            lines.append(f"  {self.base_values[i]: .6g} ± {rs[i]:.3g}%  {nm}")
+            tag = "  (weak: fixed at nominal)" if self.base.weak[i] else f" ± {rs[i]:.3g}%"
+            lines.append(f"  {self.base_values[i]: .6g}{tag}  {nm}")
         lines += [f"VIOLATION: {v}" for v in self.violations]
         return "\n".join(lines)
 
 
+def _inertia_from_parameters(v: np.ndarray, what: str) -> pin.Inertia:
+    if v[0] > 0.0:
+        return pin.Inertia.FromDynamicParameters(np.asarray(v, dtype=float))
+    if v[0] == 0.0 and not np.any(v[1:4]):
+        I = np.array([[v[4], v[5], v[7]], [v[5], v[6], v[8]], [v[7], v[8], v[9]]], dtype=float)
+        return pin.Inertia(0.0, np.zeros(3), I)
+    raise ValueError(
+        f"{what}.m = {v[0]:g} (first moments {np.asarray(v[1:4]).tolist()}): a pinocchio Inertia needs a "
+        "positive mass; the standard parameters are not physical"
+    )
+
+
 def _pin_model_with(pin_model_nominal: pin.Model, pi_s: np.ndarray) -> pin.Model:
     n = _check_model(pin_model_nominal)
+    ln = link_names(pin_model_nominal)
     m = pin.Model(pin_model_nominal)
-    arm = np.array(m.armature, dtype=float, copy=True)
+    arm = np.zeros(n)
     for j in range(n):
         b = PARAMS_PER_JOINT * j
-        v = np.asarray(pi_s[b : b + 10], dtype=float)
-        if not v[0] > 0.0:
-            raise ValueError(
-                f"{link_names(pin_model_nominal)[j]}.m = {v[0]:g}: a pinocchio Inertia needs a positive mass; "
-                "the identified standard parameters are not physical (see IdentificationResult.violations)"
-            )
-        m.inertias[j + 1] = pin.Inertia.FromDynamicParameters(v)
+        m.inertias[j + 1] = _inertia_from_parameters(np.asarray(pi_s[b : b + 10], dtype=float), ln[j])
         arm[j] = pi_s[b + 10]
     m.armature = arm
     return m
@@ -767,10 +836,10 @@ def _link_consistency(v: np.ndarray) -> tuple[dict, list[str]]:
     rep["principal_moments"] = p.tolist()
     if p[0] <= 0:
         bad.append(f"central inertia not positive definite (principal moments {np.array2string(p, precision=3)})")
-    tri = [p[0] + p[1] - p[2], p[0] + p[2] - p[1], p[1] + p[2] - p[0]]
-    rep["triangle_margin"] = float(min(tri))
-    if min(tri) < -1e-12 * max(abs(p).max(), 1e-300):
-        bad.append(f"triangle inequality violated (margin {min(tri):.3g})")
+    tri = min(p[0] + p[1] - p[2], p[0] + p[2] - p[1], p[1] + p[2] - p[0])
+    rep["triangle_margin"] = float(tri)
+    if tri < -1e-12 * max(float(np.abs(p).max()), 1e-300):
+        bad.append(f"triangle inequality violated (margin {tri:.3g})")
     return rep, bad
 
 
@@ -779,25 +848,26 @@ def check_consistency(
 ) -> tuple[list[dict], list[str]]:
     """Physical consistency of a reconstructed π_s. Returns (per-joint reports, violation strings).
 
-    A link's check is marked ``identified`` when at least one of its 10 parameters is an independent
-    base column (otherwise it is the nominal URDF link and its result says nothing about the data).
+    A link counts as ``identified`` when at least one of its 10 parameters is an estimated
+    independent base column; otherwise it is the nominal URDF link (its check says nothing about
+    the data, and its violations are tagged so).
     """
     n = len(joint_names_)
-    indep = set(base.independent.tolist())
+    est = set(base.independent[base.estimated].tolist())
     reports, violations = [], []
     for j in range(n):
         b = PARAMS_PER_JOINT * j
-        ids = [base.standard_names[b + i] for i in range(10) if b + i in indep]
+        ids = [base.standard_names[b + i] for i in range(10) if b + i in est]
         rep, bad = _link_consistency(pi_s[b : b + 10])
         rep.update(link=link_names_[j], joint=joint_names_[j], identified_parameters=ids, identified=bool(ids))
         arm = float(pi_s[b + 10])
         rep["armature"] = arm
-        if b + 10 in indep and arm < 0:
+        if b + 10 in est and arm < 0:
             bad.append(f"{joint_names_[j]}.armature = {arm:.4g} < 0")
         for k, f in enumerate(FRICTION_FIELDS):
             val = float(pi_s[b + 11 + k])
             rep[f] = val
-            if f in ("fv1", "fc") and b + 11 + k in indep and val < 0:
+            if f in ("fv1", "fc") and b + 11 + k in est and val < 0:
                 bad.append(f"{joint_names_[j]}.{f} = {val:.4g} < 0")
         rep["violations"] = bad
         reports.append(rep)
@@ -806,14 +876,25 @@ def check_consistency(
     return reports, violations
 
 
-def _data_regressor(pin_model, base: BaseParameterSet, pd: ProcessedData, data=None):
-    """Rows used (by ``pd.keep``) of the stacked standard regressor and the torque vector."""
-    W = stacked_standard_regressor(pin_model, pd.q, pd.qd, pd.qdd, base.sign_velocity_rad_s,
-                                   sign_qd=None if base.sign_velocity_rad_s > 0 else pd.sign_qd, data=data)
-    rows = pd.keep.reshape(-1)
+def _data_regressor(pin_model, pd: ProcessedData, sign_velocity_rad_s: float, rows: str = "keep", data=None):
+    """Stacked standard regressor of a processed run with parallel-filtered sign columns.
+    rows: "keep" (fitting rows) or "all". Returns (W, tau, joint index of each row)."""
+    W = stacked_standard_regressor(pin_model, pd.q, pd.qd, pd.qdd, 0.0, data=data)
     n = pd.q.shape[1]
-    joint_of_row = np.tile(np.arange(n), pd.q.shape[0])
-    return W[rows], pd.tau.reshape(-1)[rows], joint_of_row[rows]
+    N = pd.q.shape[0]
+    s_f, s2_f = pd.sign_columns(sign_velocity_rad_s)
+    W3 = W.reshape(N, n, -1)
+    j = np.arange(n)
+    W3[:, j, PARAMS_PER_JOINT * j + 12] = s2_f
+    W3[:, j, PARAMS_PER_JOINT * j + 13] = s_f
+    joint_of_row = np.tile(j, N)
+    if rows == "all":
+        return W, pd.tau.reshape(-1), joint_of_row
+    m = pd.keep.reshape(-1)
+    return W[m], pd.tau.reshape(-1)[m], joint_of_row[m]
+
+
+SIGN_VELOCITY_CANDIDATES = (0.0, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05)
 
 
 def identify(
@@ -822,85 +903,112 @@ def identify(
     *,
     base: BaseParameterSet | None = None,
     options: ProcessingOptions | None = None,
-    sign_velocity_rad_s: float = 0.0,
-    rank_tolerance: float | None = None,
+    sign_velocity_rad_s: float | str = "auto",
 ) -> IdentificationResult:
     """Identify base parameters, armature and friction from one or more measured runs.
 
-    ``pin_model_nominal``: URDF model (inertias used only for the dependent parameters and as the
-    kinematic structure; its armature is ignored and taken as 0 for dependent armature columns).
-    ``sign_velocity_rad_s``: sign smoothing of the friction model used in the regressor and in the
-    identified model (0 = exact sign; slow rows are dropped anyway).
+    ``pin_model_nominal``: the URDF model (kinematics, gravity, and the values of the dependent and
+    weak parameters; its armature is ignored, nominal armature = 0).
+    ``sign_velocity_rad_s``: sign() of the friction model, used in the regressor and in the
+    identified model: 0 = exact sign, v > 0 = tanh(q̇/v), or "auto": pick the candidate of
+    ``SIGN_VELOCITY_CANDIDATES`` with the smallest OLS residual over ALL rows (slow ones included,
+    that is where it matters); the final fit always uses the fitting rows only.
     """
     runs = [samples] if isinstance(samples, MeasuredSamples) else list(samples)
     if not runs:
         raise ValueError("identify: no samples")
     n = _check_model(pin_model_nominal)
     o = ProcessingOptions() if options is None else options
-    if base is None:
-        base = compute_base_parameters(pin_model_nominal, sign_velocity_rad_s=sign_velocity_rad_s,
-                                       rank_tolerance=rank_tolerance)
-    elif base.sign_velocity_rad_s != sign_velocity_rad_s:
-        raise ValueError(f"base set computed with sign_velocity_rad_s={base.sign_velocity_rad_s}, identify called with {sign_velocity_rad_s}")
     jn, ln = joint_names(pin_model_nominal), link_names(pin_model_nominal)
-    pi_nom = nominal_standard_parameters(pin_model_nominal, armature=np.zeros(n))
-    data = pin_model_nominal.createData()
-    Ws, ys, js = [], [], []
-    ptp = np.zeros(n)
-    vmax = np.zeros(n)
-    for run in runs:
-        if run.q.shape[1] != n:
-            raise ValueError(f"samples have {run.q.shape[1]} joints, model has {n}")
-        pd = process_samples(run, o)
-        W, y, jr = _data_regressor(pin_model_nominal, base, pd, data)
-        Ws.append(W); ys.append(y); js.append(jr)
-        ptp = np.maximum(ptp, pd.ptp_q)
-        vmax = np.maximum(vmax, pd.max_abs_qd)
-    W = np.vstack(Ws); y = np.concatenate(ys); jr = np.concatenate(js)
-    rows_used = np.bincount(jr, minlength=n)
-    W1 = W[:, base.independent]
-    y1 = y - W[:, base.dependent] @ pi_nom[base.dependent]
-    motion = [(jn[j], float(ptp[j]), float(vmax[j]), int(rows_used[j])) for j in range(n)]
-    cond = check_excitation(W1, base, motion)
-    cn = np.linalg.norm(W1, axis=0)
-    cond_scaled = float(np.linalg.cond(W1 / cn))
+    with single_threaded_blas():
+        base = compute_base_parameters(pin_model_nominal) if base is None else base
+        if base.n_joints != n:
+            raise ValueError(f"base parameter set is for {base.n_joints} joints, the model has {n}")
+        pi_nom = nominal_standard_parameters(pin_model_nominal, armature=np.zeros(n))
+        bb_nom = base.base_values(pi_nom)
+        est, weak = base.estimated, base.weak
+        est_names = [base.names[i] for i in est]
+        data = pin_model_nominal.createData()
+        pds = []
+        for run in runs:
+            if run.q.shape[1] != n:
+                raise ValueError(f"samples have {run.q.shape[1]} joints, the model has {n}")
+            pds.append(process_samples(run, o))
 
-    # OLS (for π1), then WLS with per-joint σ
-    r = base.rank
-    p1_ols = np.linalg.lstsq(W1, y1, rcond=None)[0]
-    res = y1 - W1 @ p1_ols
-    N = y.size
-    sigma = np.empty(n)
-    for j in range(n):
-        m = jr == j
-        dof = max(rows_used[j] - r * rows_used[j] / N, 1.0)
-        sigma[j] = np.sqrt(np.sum(res[m] ** 2) / dof)
-    sigma = np.where(sigma > 0, sigma, np.finfo(float).tiny)
-    w = 1.0 / sigma[jr]
-    Aw = W1 * w[:, None]
-    p1_wls, *_ = np.linalg.lstsq(Aw, y1 * w, rcond=None)
-    resw = (y1 - W1 @ p1_wls) * w
-    s2 = float(resw @ resw) / max(N - r, 1)
-    _, Rw = np.linalg.qr(Aw)
-    Rinv = sla.solve_triangular(Rw, np.eye(r))
-    std = np.sqrt(s2 * np.sum(Rinv**2, axis=1))
-    ols_b = p1_ols + base.beta @ pi_nom[base.dependent]
-    wls_b = p1_wls + base.beta @ pi_nom[base.dependent]
+        def assemble(v: float, rows: str):
+            parts = [_data_regressor(pin_model_nominal, pd, v, rows, data) for pd in pds]
+            W = np.vstack([p[0] for p in parts])[:, base.independent]
+            y = np.concatenate([p[1] for p in parts])
+            jr = np.concatenate([p[2] for p in parts])
+            return W[:, est], y - W[:, weak] @ bb_nom[weak], jr, y
 
-    def fit_nrmse(p1):
-        e = y1 - W1 @ p1
-        return np.array([nrmse(e[jr == j], y[jr == j]) for j in range(n)])
+        ptp = np.max([pd.ptp_q for pd in pds], axis=0)
+        vmax = np.max([pd.max_abs_qd for pd in pds], axis=0)
+        rows_used = np.sum([pd.keep.sum(axis=0) for pd in pds], axis=0)
+        motion = [(jn[j], float(ptp[j]), float(vmax[j]), int(rows_used[j])) for j in range(n)]
 
-    pi_s = pi_nom.copy()
-    pi_s[base.independent] = p1_wls
+        scan: dict[float, float] = {}
+        if isinstance(sign_velocity_rad_s, str):
+            if sign_velocity_rad_s != "auto":
+                raise ValueError(f"sign_velocity_rad_s = {sign_velocity_rad_s!r}: a number >= 0 or 'auto'")
+            for v in SIGN_VELOCITY_CANDIDATES:
+                A, y, jr, _ = assemble(v, "all")
+                p = np.linalg.lstsq(A, y, rcond=None)[0]
+                e = y - A @ p
+                scan[v] = float(sum(nrmse(e[jr == j], y[jr == j]) ** 2 for j in range(n)))
+            sv = min(scan, key=scan.get)
+        else:
+            sv = float(sign_velocity_rad_s)
+            if not sv >= 0:
+                raise ValueError(f"sign_velocity_rad_s = {sv} must be >= 0")
+
+        A, y, jr, tau = assemble(sv, "keep")
+        nw = int(weak.sum())
+        cond = check_excitation(A, est_names, motion,
+                                note=f" ({base.rank} base parameters, {nw} weak fixed at nominal)" if nw else "")
+        cn = np.linalg.norm(A, axis=0)
+        cond_scaled = float(np.linalg.cond(A / cn))
+
+        # OLS, then WLS with per-joint σ_j from the OLS residuals
+        r = A.shape[1]
+        N = y.size
+        p_ols = np.linalg.lstsq(A, y, rcond=None)[0]
+        res = y - A @ p_ols
+        sigma = np.empty(n)
+        for j in range(n):
+            m = jr == j
+            dof = max(rows_used[j] - r * rows_used[j] / N, 1.0)
+            sigma[j] = np.sqrt(np.sum(res[m] ** 2) / dof)
+        sigma = np.where(sigma > 0, sigma, np.finfo(float).tiny)
+        w = 1.0 / sigma[jr]
+        Aw = A * w[:, None]
+        p_wls = np.linalg.lstsq(Aw, y * w, rcond=None)[0]
+        resw = (y - A @ p_wls) * w
+        s2 = float(resw @ resw) / max(N - r, 1)
+        _, Rw = np.linalg.qr(Aw)
+        Rinv = sla.solve_triangular(Rw, np.eye(r))
+        std = np.full(base.rank, np.nan)
+        std[est] = np.sqrt(s2 * np.sum(Rinv**2, axis=1))
+
+    def full(p):
+        b = bb_nom.copy()
+        b[est] = p
+        return b
+
+    def fit_nrmse(p):
+        e = y - A @ p
+        return np.array([nrmse(e[jr == j], tau[jr == j]) for j in range(n)])
+
+    wls_b = full(p_wls)
+    pi_s = base.standard_from_base(wls_b, pi_nom)
     reports, violations = check_consistency(pi_s, base, ln, jn)
     return IdentificationResult(
         joint_names=jn, link_names=ln, base=base,
-        base_values=wls_b, ols_values=ols_b, wls_values=wls_b, base_std=std,
-        sigma_joint=sigma, fit_nrmse_ols=fit_nrmse(p1_ols), fit_nrmse_wls=fit_nrmse(p1_wls),
+        base_values=wls_b, ols_values=full(p_ols), wls_values=wls_b, base_std=std,
+        sigma_joint=sigma, fit_nrmse_ols=fit_nrmse(p_ols), fit_nrmse_wls=fit_nrmse(p_wls),
         rows_used=rows_used, condition_number=cond, condition_number_scaled=cond_scaled,
         standard_parameters=pi_s, pin_model_nominal=pin_model_nominal,
-        sign_velocity_rad_s=float(sign_velocity_rad_s), consistency=reports, violations=violations,
+        sign_velocity_rad_s=sv, sign_velocity_scan=scan, consistency=reports, violations=violations,
         options=o,
     )
 
@@ -908,6 +1016,16 @@ def identify(
 def predict_torque(model, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
     """τ = model.inverse_dynamics for every row of N × n arrays (any object with that method)."""
     return np.array([model.inverse_dynamics(q[k], qd[k], qdd[k]) for k in range(q.shape[0])])
+
+
+def predict_processed(model, pd: ProcessedData) -> np.ndarray:
+    """Model torque comparable with the filtered measured torque ``pd.tau``: rigid body + armature
+    at the filtered states, friction at full rate through the same zero-phase filter."""
+    pm, fr = model.pin_model, model.friction
+    data = pm.createData()
+    rigid = np.array([pin.rnea(pm, data, pd.q[k], pd.qd[k], pd.qdd[k]) for k in range(pd.q.shape[0])])
+    f_full = np.array([fr.torque(v) for v in pd.qd_full])
+    return rigid + (f_full if pd.sos is None else signal.sosfiltfilt(pd.sos, f_full, axis=0))[pd.idx]
 
 
 def validate(
@@ -920,28 +1038,28 @@ def validate(
 ) -> np.ndarray:
     """Per-joint torque prediction NRMSE = RMS(τ_meas − τ_model) / RMS(τ_meas) on other run(s).
 
-    The runs go through the same filtering/differentiation/decimation as in identification (the
-    model is evaluated at the filtered states and compared with the filtered torque). All rows are
-    used unless ``exclude_slow`` (then the friction-sign-ambiguous rows are dropped as in fitting).
+    The runs go through the same processing as in identification and the prediction through the
+    same filter (:func:`predict_processed`); all rows (after trimming) count unless
+    ``exclude_slow``. Stored in ``result.validation_nrmse`` unless ``store=False``.
     """
     runs = [samples] if isinstance(samples, MeasuredSamples) else list(samples)
     o = options if options is not None else (result.options or ProcessingOptions())
     model = result.to_model()
     errs, refs, masks = [], [], []
-    for run in runs:
-        pd = process_samples(run, o)
-        pred = predict_torque(model, pd.q, pd.qd, pd.qdd)
-        errs.append(pd.tau - pred); refs.append(pd.tau); masks.append(pd.keep if exclude_slow else np.ones_like(pd.keep))
-    e = np.vstack(errs); r = np.vstack(refs); m = np.vstack(masks)
+    with single_threaded_blas():
+        for run in runs:
+            pd = process_samples(run, o)
+            pred = predict_processed(model, pd)
+            errs.append(pd.tau - pred)
+            refs.append(pd.tau)
+            masks.append(pd.keep if exclude_slow else np.ones_like(pd.keep))
+    e, r, m = np.vstack(errs), np.vstack(refs), np.vstack(masks)
     out = np.array([nrmse(e[m[:, j], j], r[m[:, j], j]) for j in range(e.shape[1])])
     if store:
         result.validation_nrmse = out
     return out
 
 
-# ----------------------------------------------------------------------------------------------
-# synthetic measurements (offline tests; the real data come from the emulator through the transport)
-# ----------------------------------------------------------------------------------------------
 @dataclass
 class SensorModel:
     """What a CiA-402 drive reports, output side, per joint (arrays of length n).
@@ -993,4 +1111,4 @@ def synthesize_measurements(
         u = s.torque_per_permille
         pm = tau / u + s.torque_permille_std * rng.standard_normal(tau.shape)
         taum = (np.round(pm) if s.quantise else pm) * u
-    return MeasuredSamples(t=t, q=qm, qd=qdm, tau=taum)
+    return MeasuredSamples(t=t, q=qm, qd=qdm, tau=taum, qdd=qdd.copy() if sensor is None else None)

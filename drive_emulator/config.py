@@ -27,7 +27,8 @@ DRIVE_KEYS = {
     "overspeed_factor": (1.5, 1.0, 100.0),  # fault above this × the URDF velocity limit
 }
 TOP_KEYS = {
-    "urdf", "period_s", "transport_delay_cycles", "watchdog_timeout_s", "gravity_mps2", "payload",
+    "urdf", "period_s", "transport_delay_cycles", "watchdog_timeout_s", "lockstep_watchdog_timeout_s",
+    "gravity_mps2", "payload",
     "noise", "drive", "identity", "flange_link",
 }
 
@@ -81,6 +82,7 @@ class EmulatorConfig:
     period_s: float = 0.001
     transport_delay_cycles: int = 1
     watchdog_timeout_s: float = 0.1
+    lockstep_watchdog_timeout_s: float = 1.0
     gravity_mps2: float = 9.81
     flange_link: str = "flange"
     payload: Payload = field(default_factory=Payload)
@@ -177,6 +179,7 @@ def load_emulator_config(path: str | Path, payload_mass_kg: float | None = None,
         period_s=_number(raw, "period_s", path.name, 0.001, 1e-5, 0.1),
         transport_delay_cycles=int(_number(raw, "transport_delay_cycles", path.name, 1, 0, 100)),
         watchdog_timeout_s=_number(raw, "watchdog_timeout_s", path.name, 0.1, 0.001, 60.0),
+        lockstep_watchdog_timeout_s=_number(raw, "lockstep_watchdog_timeout_s", path.name, 1.0, 0.001, 600.0),
         gravity_mps2=_number(raw, "gravity_mps2", path.name, 9.81, 0.0, 100.0),
         flange_link=str(raw.get("flange_link", "flange")),
         payload=payload, noise=noise)

@@ -117,8 +117,9 @@ class Plant:
             p.setGravity(0, 0, -self.config.gravity_mps2, physicsClientId=c)
             p.setTimeStep(self.config.period_s, physicsClientId=c)
             # The brake is a velocity motor solved by the constraint solver; its default early exit
-            # (residual 1e-7) lets a braked joint creep ~0.5 mrad/s under load. Solve it out.
-            p.setPhysicsEngineParameter(solverResidualThreshold=1e-12, physicsClientId=c)
+            # (residual 1e-7, 50 iterations) lets a braked joint creep ~0.5 mrad/s under load.
+            p.setPhysicsEngineParameter(numSolverIterations=100, solverResidualThreshold=1e-12,
+                                        physicsClientId=c)
             self.body = p.loadURDF(path, useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                                    physicsClientId=c)
         finally:

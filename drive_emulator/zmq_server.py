@@ -6,8 +6,11 @@ without stepping (idempotent); an older one is refused as stale.
 Real time: the plant steps on the server's own deadline clock (absolute deadlines, missed ticks
 skipped and counted) with a zero-order hold on the latest outputs; each "pdo" message latches its
 outputs and is answered at once with the latest inputs — a late controller has physical consequences.
-In both modes the communication watchdog trips (every drive faults) when no fresh outputs arrive for
-watchdog_timeout_s once cyclic exchange has begun.
+In both modes the communication watchdog trips (every drive faults) when no fresh outputs arrive in
+time once cyclic exchange has begun: watchdog_timeout_s (100 ms, an SM watchdog) in real time. In
+lockstep the plant stands still between exchanges, so a pause of the controller has no physical
+consequence there and the watchdog only has to notice a master that went away:
+lockstep_watchdog_timeout_s (1 s), long enough that a busy 2-core CI machine does not trip it.
 """
 
 from __future__ import annotations
@@ -74,6 +77,10 @@ class ZmqServer:
                 com = message.get("com_m")
                 if not isinstance(mass, (int, float)) or isinstance(mass, bool):
                     raise MessageError(f"'mass_kg' must be a number, got {mass!r}")
+                if com is not None and not (
+                        isinstance(com, list) and len(com) == 3
+                        and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in com)):
+                    raise MessageError(f"'com_m' must be a list of 3 numbers, got {com!r}")
                 try:
                     self.emulator.set_payload(float(mass), com)
                 except ValueError as error:
@@ -134,7 +141,9 @@ class ZmqServer:
 
     # -- loop --------------------------------------------------------------------------------------
     def _watchdog(self, now_s: float) -> None:
-        if self.last_fresh_s is not None and now_s - self.last_fresh_s > self.emulator.config.watchdog_timeout_s:
+        config = self.emulator.config
+        timeout_s = config.lockstep_watchdog_timeout_s if self.clock == "lockstep" else config.watchdog_timeout_s
+        if self.last_fresh_s is not None and now_s - self.last_fresh_s > timeout_s:
             log.warning("watchdog: no fresh outputs for %.0f ms; every drive faults (0x8130)",
                         (now_s - self.last_fresh_s) * 1e3)
             self.emulator.communication_lost()

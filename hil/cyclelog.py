@@ -57,10 +57,13 @@ barrier.
 
 from __future__ import annotations
 
+import argparse
 import mmap
-import multiprocessing as mp
 import os
+import select
 import signal
+import subprocess
+import sys
 import time
 from multiprocessing import shared_memory
 from pathlib import Path
@@ -193,21 +196,40 @@ class ShmRing:
         self.capacity = int(capacity)
         self.itemsize = self.dtype.itemsize
         size = _CTL_BYTES + self.capacity * self.itemsize
-        self.shm = shared_memory.SharedMemory(name=name, create=create, size=size if create else 0)
-        self.name = self.shm.name
-        self._ctl_mv = self.shm.buf[:_CTL_BYTES]
+        self.shm: shared_memory.SharedMemory | None = None
+        self._mm: mmap.mmap | None = None
+        if create:
+            self.shm = shared_memory.SharedMemory(create=True, size=size)
+            self.name = self.shm.name
+            buf = self.shm.buf
+        else:
+            # Attach by mapping /dev/shm directly: SharedMemory(name) would register the
+            # segment with this process's resource_tracker, which unlinks it at exit (bpo-39959).
+            if name is None:
+                raise ValueError("name required to attach")
+            self.name = name.lstrip("/")
+            fd = os.open(f"/dev/shm/{self.name}", os.O_RDWR)
+            try:
+                self._mm = mmap.mmap(fd, size)
+            finally:
+                os.close(fd)
+            buf = memoryview(self._mm)
+        self._buf = buf
+        self._ctl_mv = buf[:_CTL_BYTES]
         self._ctl = self._ctl_mv.cast("Q")      # memoryview: fast int load/store, no numpy scalar
-        self._data_mv = self.shm.buf[_CTL_BYTES:size]
+        self._data_mv = buf[_CTL_BYTES:size]
         self._slots = np.ndarray((self.capacity,), dtype=self.dtype, buffer=self._data_mv)
         if create:
-            for i in range(_CTL_BYTES // 8):
-                self._ctl[i] = 0
+            # Zero everything now: pre-faults every page, so the loop never takes a
+            # first-touch page fault in push() (~1-2 µs each, one per 8 records otherwise).
+            np.frombuffer(buf, dtype=np.uint8, count=size)[:] = 0
         # producer-local copies (the producer is the only writer of _W/_DROP)
         self._w = self._ctl[_W]
         self._r_seen = self._ctl[_R]
         self.dropped = self._ctl[_DROP]
         # consumer-local copy
         self._r = self._ctl[_R]
+        self.closed = False
 
     # --- producer ---------------------------------------------------------------------------
     def push(self, rec: np.ndarray) -> bool:
@@ -249,6 +271,10 @@ class ShmRing:
             parts.append(self._data_mv[0:(n - n1) * sz])
         return n, parts
 
+    def take_over_consumer(self) -> None:
+        """Become the consumer from where the previous one stopped (writer died)."""
+        self._r = self._ctl[_R]
+
     def commit(self, n: int) -> None:
         """Mark ``n`` records consumed (frees their slots for the producer)."""
         self._r += n
@@ -260,21 +286,36 @@ class ShmRing:
     def set_ctl(self, i: int, v: int) -> None:
         self._ctl[i] = v
 
-    def close(self, unlink: bool = False) -> None:
-        """Release buffer exports, unmap, optionally unlink the segment."""
-        if self.shm is None:
-            return
-        del self._slots
-        self._ctl.release()
-        self._ctl_mv.release()
-        self._data_mv.release()
-        self.shm.close()
-        if unlink:
+    def unlink(self) -> None:
+        """Remove the segment's name; the memory lives on until every mapping is gone."""
+        if self.shm is not None:
             try:
                 self.shm.unlink()
             except FileNotFoundError:
                 pass
-        self.shm = None
+        else:
+            try:
+                os.unlink(f"/dev/shm/{self.name}")
+            except FileNotFoundError:
+                pass
+
+    def close(self, unlink: bool = False) -> None:
+        """Release buffer exports and unmap (optionally unlink first)."""
+        if self.closed:
+            return
+        if unlink:
+            self.unlink()
+        del self._slots
+        self._ctl.release()
+        self._ctl_mv.release()
+        self._data_mv.release()
+        if self.shm is not None:
+            self.shm.close()
+        else:
+            self._buf.release()
+            assert self._mm is not None
+            self._mm.close()
+        self.closed = True
 
 
 def _drain_to_fd(ring: ShmRing, fd: int, offset: int) -> tuple[int, int]:
@@ -291,18 +332,22 @@ def _drain_to_fd(ring: ShmRing, fd: int, offset: int) -> tuple[int, int]:
     return n, offset
 
 
-def _writer_main(shm_name: str, path: str, dtype_descr: list, capacity: int,
-                 flush_interval_s: float, conn: Any, parent_pid: int) -> None:
-    """Writer process: drain the ring every flush_interval_s until close or parent exit."""
+def _writer_main(shm_name: str, path: str, itemsize: int, capacity: int,
+                 flush_interval_s: float, parent_pid: int, wake_fd: int = 0) -> str:
+    """Writer process body: drain the ring every flush_interval_s until close or parent exit.
+
+    ``wake_fd`` is the read end of a pipe from the parent (stdin): a byte = "close requested,
+    wake up"; EOF = the parent is gone (even after SIGKILL). Returns the footer reason.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C goes to the loop, which closes us
     stop = {"sigterm": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("sigterm", True))
     try:  # never compete with the loop at RT priority (if inherited without RESET_ON_FORK)
         if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except OSError:
+    except (OSError, AttributeError):
         pass
-    ring = ShmRing(_dtype_from_lists(dtype_descr), capacity, name=shm_name, create=False)
+    ring = ShmRing(np.dtype((np.void, itemsize)), capacity, name=shm_name, create=False)
     fd = os.open(path, os.O_WRONLY | os.O_APPEND)
     offset = os.fstat(fd).st_size
     ring.set_ctl(_FOFF, offset)
@@ -330,21 +375,38 @@ def _writer_main(shm_name: str, path: str, dtype_descr: list, capacity: int,
             elif os.getppid() != parent_pid:
                 reason = "parent-exit"
             else:
+                # Sleep one flush interval; wakes early on the close byte or on EOF.
                 try:
-                    # Sleep one flush interval; returns early on the close byte or on EOF
-                    # (parent died, even by SIGKILL).
-                    if conn.poll(flush_interval_s):
-                        conn.recv_bytes()
-                    continue
-                except (EOFError, OSError):
-                    reason = "parent-exit"
+                    rd, _, _ = select.select([wake_fd], [], [], flush_interval_s)
+                except InterruptedError:
+                    rd = []
+                if not rd or os.read(wake_fd, 64):
+                    continue                        # timeout, or close byte (flag re-read)
+                reason = "parent-exit"              # EOF: parent died
+                if ring.ctl(_CLOSING):
+                    reason = "close"
             drain()                                 # final drain (parent gone / terminating)
             break
         os.write(fd, encode_footer(total, ring.ctl(_DROP), max_chunk, reason))
         ring.set_ctl(_STATE, _ST_DONE)
     finally:
         os.close(fd)
-        ring.close(unlink=(reason != "close"))   # parent gone: nobody else will unlink
+        ring.close()
+    return reason
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    """Entry point of the writer process (``python -m hil.cyclelog --shm ...``)."""
+    ap = argparse.ArgumentParser(description="hil cycle-log writer process (internal)")
+    ap.add_argument("--shm", required=True)
+    ap.add_argument("--path", required=True)
+    ap.add_argument("--itemsize", type=int, required=True)
+    ap.add_argument("--capacity", type=int, required=True)
+    ap.add_argument("--flush", type=float, required=True)
+    ap.add_argument("--parent", type=int, required=True)
+    a = ap.parse_args(argv)
+    _writer_main(a.shm, a.path, a.itemsize, a.capacity, a.flush, a.parent, sys.stdin.fileno())
+    return 0
 
 
 class CycleLogWriter:
@@ -365,24 +427,26 @@ class CycleLogWriter:
         with open(self.path, "wb") as f:          # header first, so the file is always valid
             f.write(encode_header(self.n_joints, metadata))
         self._ring = ShmRing(self.dtype, capacity)
-        ctx = mp.get_context("spawn")             # no fork: the loop process may have threads
-        rx, self._tx = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(
-            target=_writer_main, name="hil-cyclelog-writer", daemon=False,
-            args=(self._ring.name, self.path, _descr_to_lists(self.dtype), self._ring.capacity,
-                  self.flush_interval_s, rx, os.getpid()))
-        self._proc.start()
-        rx.close()                                # so the writer sees EOF if we die
+        # Writer = plain subprocess (not multiprocessing spawn: no re-import of __main__, works
+        # from any script). stdin is the wake/EOF pipe; close_fds so no other child holds it.
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "hil.cyclelog", "--shm", self._ring.name, "--path", self.path,
+             "--itemsize", str(self.dtype.itemsize), "--capacity", str(self._ring.capacity),
+             "--flush", repr(self.flush_interval_s), "--parent", str(os.getpid())],
+            stdin=subprocess.PIPE, close_fds=True)
         t_end = time.monotonic() + start_timeout_s
         while self._ring.ctl(_STATE) < _ST_RUNNING:   # surface start-up errors here, not later
-            if not self._proc.is_alive():
+            if self._proc.poll() is not None:
                 self._ring.close(unlink=True)
-                raise RuntimeError(f"cycle-log writer failed to start (exit {self._proc.exitcode})")
+                raise RuntimeError(f"cycle-log writer failed to start (exit {self._proc.returncode})")
             if time.monotonic() > t_end:
-                self._proc.terminate()
+                self._proc.kill()
                 self._ring.close(unlink=True)
                 raise RuntimeError("cycle-log writer did not start in time")
             time.sleep(0.002)
+        # Both processes have it mapped: drop the name now, so the segment can never leak
+        # (the kernel frees it when the last mapping goes, whatever kills us).
+        self._ring.unlink()
 
     # --- hot loop ---------------------------------------------------------------------------
     def push(self) -> bool:
@@ -403,7 +467,11 @@ class CycleLogWriter:
 
     # --- outside the loop -------------------------------------------------------------------
     def writer_alive(self) -> bool:
-        return self._proc.is_alive()
+        return self._proc.poll() is None
+
+    @property
+    def writer_pid(self) -> int:
+        return self._proc.pid
 
     def backlog(self) -> int:
         """Records pushed but not yet written (ring fill level)."""
@@ -416,19 +484,25 @@ class CycleLogWriter:
         self.closed = True
         self._ring.request_close()
         try:
-            self._tx.send_bytes(b"c")             # wake the writer now
+            assert self._proc.stdin is not None
+            self._proc.stdin.write(b"c")          # wake the writer now
+            self._proc.stdin.flush()
+        except (OSError, ValueError):
+            pass
+        try:
+            self._proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait(2.0)
+        try:
+            self._proc.stdin.close()              # type: ignore[union-attr]
         except OSError:
             pass
-        self._proc.join(timeout_s)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(2.0)
         if self._ring.ctl(_STATE) == _ST_DONE and self._ring.ctl(_R) == self._ring.pushed:
             self.footer_reason = "close"
         else:                                     # writer died or left early: finish here
             self._fallback_drain()
-        self._tx.close()
-        self._ring.close(unlink=True)
+        self._ring.close()
 
     def _fallback_drain(self) -> None:
         """Writer died: cut any torn chunk/footer and drain what is left from this process."""
@@ -438,6 +512,7 @@ class CycleLogWriter:
                 f.truncate(good)
             fd = f.fileno()
             os.lseek(fd, 0, os.SEEK_END)
+            self._ring.take_over_consumer()
             n, _ = _drain_to_fd(self._ring, fd, good)
             done = self._ring.ctl(_R)
             os.write(fd, encode_footer(done, self.dropped, n, "fallback"))
@@ -560,3 +635,7 @@ def read_cycle_log(path: str | os.PathLike) -> CycleLog:
     finally:
         mm.close()
     return CycleLog(header, records, truncated, footer, n_chunks)
+
+
+if __name__ == "__main__":
+    raise SystemExit(_cli())

@@ -68,7 +68,8 @@ def text_histogram(values_us: Iterable[float] | np.ndarray,
 
     ``bins``: ``None`` -> 1-2-5 µs edges (0,1,2,5,10,...) trimmed to the data range;
     an int -> that many equal-width bins over [min, max]; a sequence -> explicit edges (µs).
-    Bins are half-open [lo, hi) except the last, which is closed (numpy.histogram rule).
+    Bins are half-open [lo, hi) except the last explicit/int bin, which is closed
+    (numpy.histogram rule); default edges always extend past the data max.
     Values below the first / above the last edge go to "<" / ">" overflow rows (shown only
     when non-empty, like cyclictest's "Histogram Overflows"). Empty leading/trailing bins
     are trimmed. ``log=True`` scales bars by log10(1+count) so rare tail events stay visible
@@ -79,7 +80,9 @@ def text_histogram(values_us: Iterable[float] | np.ndarray,
     if a.size == 0:
         return "(no data)"
     lo, hi = float(a.min()), float(a.max())
+    closed_last = True   # numpy rule; irrelevant (and not shown) for the default edges
     if bins is None:
+        closed_last = False
         e = np.asarray(_EDGES_125_US, dtype=np.float64)
         if lo < 0:  # negative values (e.g. early wake): mirror the 1-2-5 series
             e = np.concatenate([-e[:0:-1], e])
@@ -89,6 +92,10 @@ def text_histogram(values_us: Iterable[float] | np.ndarray,
         edges = e[i0:i1]
         if edges.size < 2:
             edges = np.array([edges[0], edges[0] + 1.0])
+        if hi >= edges[-1]:   # beyond the 1-2-5 table: close the range at the data max
+            if hi > edges[-1]:
+                edges = np.append(edges, hi)
+            closed_last = True
     elif isinstance(bins, (int, np.integer)):
         if hi == lo:
             hi = lo + 1.0
@@ -109,7 +116,7 @@ def text_histogram(values_us: Iterable[float] | np.ndarray,
     nz = np.nonzero(counts)[0]
     if nz.size:
         for i in range(int(nz[0]), int(nz[-1]) + 1):
-            close = "]" if i == counts.size - 1 else ")"
+            close = "]" if (closed_last and i == counts.size - 1) else ")"
             labels.append(f"[{_fmt_edge(edges[i])}, {_fmt_edge(edges[i + 1])}{close}")
             cs.append(int(counts[i]))
     if over:
@@ -117,7 +124,7 @@ def text_histogram(values_us: Iterable[float] | np.ndarray,
         cs.append(over)
 
     cmax = max(cs)
-    lw = max(len(s) for s in labels)
+    lw = max(max(len(s) for s in labels), len("bin (µs)"))
     nw = len(str(cmax))
     scale = "log10(1+n)" if log else "linear"
     lines = [f"{'bin (µs)':<{lw}} | {'count (' + scale + ')':<{width}} | {'n':>{nw}}"]

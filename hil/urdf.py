@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 
 # Relative slack for the triangle inequality: tensors printed with 6 significant digits may sit on
-# the boundary (a thin rod or a flat plate) and still be physical.
-TRIANGLE_RTOL = 1e-6
+# the boundary (a thin rod or a flat plate) and still be physical. Each such number is off by up to
+# 5e-6 of itself (half a unit in the 6th digit of 1.00000), so I1 + I2 may fall 1e-5 × I3 short.
+TRIANGLE_RTOL = 1e-5
 
 
 class UrdfError(ValueError):

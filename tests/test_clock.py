@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import gc
+import os
 import time
 
 import numpy as np
 import pytest
 
 from hil.clock import DeadlineClock
+from hil.rt import RtSetting, format_settings, prepare_realtime, restore
 
 P = 1_000_000  # 1 ms
 
@@ -36,13 +39,13 @@ class FakeTime:
         self.t += ns
 
 
-def make(step: int = 0, spin_ns: int = 100_000) -> tuple[FakeTime, DeadlineClock]:
+def make(step: int = 0, spin_ns: int = 0) -> tuple[FakeTime, DeadlineClock]:
     ft = FakeTime(step=step)
     return ft, DeadlineClock(P, now_ns=ft.now_ns, sleep_s=ft.sleep_s, spin_ns=spin_ns)
 
 
 def test_no_drift_over_a_million_ticks() -> None:
-    ft, clk = make(step=30_000)           # 30 µs per clock read: a few spin iterations
+    ft, clk = make(step=30_000, spin_ns=100_000)   # 30 µs per clock read: a few spins
     t0 = ft.t
     clk.start()
     rng = np.random.default_rng(0)
@@ -52,7 +55,7 @@ def test_no_drift_over_a_million_ticks() -> None:
         info = clk.wait()
         if info.deadline_ns != t0 + (k + 1) * P:      # exact grid, checked every tick
             pytest.fail(f"tick {k}: deadline {info.deadline_ns} != {t0 + (k + 1) * P}")
-        if not 0 <= info.lateness_ns < 30_000 or info.skipped:
+        if not 0 <= info.lateness_ns <= 30_000 or info.skipped:
             pytest.fail(f"tick {k}: lateness {info.lateness_ns} skipped {info.skipped}")
         ft.work(works[k % 1000])
     assert clk.ticks == n
@@ -175,3 +178,44 @@ def test_real_clock_smoke() -> None:
         assert info.woke_ns >= info.deadline_ns
     assert clk.ticks == 20
     assert time.monotonic_ns() >= first + 19 * 2_000_000
+
+
+# --- hil.rt (kept here: the RT set-up belongs with the loop clock) -------------------------
+
+def test_nothing_requested_only_gc() -> None:
+    try:
+        s = prepare_realtime()
+        assert [x.name for x in s] == ["gc", "sched_fifo", "affinity", "mlockall",
+                                       "cpu_dma_latency", "timer_slack"]
+        assert s[0].applied and not gc.isenabled()
+        assert all(not x.applied and x.detail == "not requested" for x in s[1:])
+        txt = format_settings(s)
+        assert "gc" in txt and "not requested" in txt and len(txt.splitlines()) == 6
+    finally:
+        restore()
+    assert gc.isenabled()
+
+
+def test_affinity_to_current_cpu_set() -> None:
+    cpus = sorted(os.sched_getaffinity(0))
+    try:
+        s = {x.name: x for x in prepare_realtime(cpus=cpus)}
+        assert s["affinity"].applied, s["affinity"].detail
+        assert sorted(os.sched_getaffinity(0)) == cpus
+    finally:
+        restore()
+
+
+def test_unavailable_cpu_reported_not_raised() -> None:
+    try:
+        s = {x.name: x for x in prepare_realtime(cpus=[4096])}
+        assert not s["affinity"].applied and "EINVAL" in s["affinity"].detail
+    finally:
+        restore()
+
+
+def test_format_settings() -> None:
+    txt = format_settings([RtSetting("sched_fifo", False, "EPERM"),
+                           RtSetting("gc", True, "disabled")])
+    assert txt.splitlines()[0].split() == ["sched_fifo", "off", "EPERM"]
+    assert txt.splitlines()[1].split()[:2] == ["gc", "ON"]

@@ -13,11 +13,11 @@ import numpy as np
 
 from transport import cia402, pdo
 
-# CiA 301 data types: numpy kind → (code, ESI name).
+# CiA 301 data types: (numpy kind, size) → (code, ESI name).
 DATATYPE_BY_KIND = {
-    "<u1": (0x0005, "USINT"), "<i1": (0x0002, "SINT"),
-    "<u2": (0x0006, "UINT"), "<i2": (0x0003, "INT"),
-    "<u4": (0x0007, "UDINT"), "<i4": (0x0004, "DINT"),
+    ("u", 1): (0x0005, "USINT"), ("i", 1): (0x0002, "SINT"),
+    ("u", 2): (0x0006, "UINT"), ("i", 2): (0x0003, "INT"),
+    ("u", 4): (0x0007, "UDINT"), ("i", 4): (0x0004, "DINT"),
 }
 DATATYPE_CODES = {name: code for code, name in DATATYPE_BY_KIND.values()}
 
@@ -133,8 +133,9 @@ class DeviceDescription:
 def _pdo(index: int, name: str, sm: int, entries) -> Pdo:
     out = []
     for field_name, kind, obj, sub in entries:
-        code_name = DATATYPE_BY_KIND[np.dtype(kind).str][1]
-        out.append(PdoEntry(obj, sub, np.dtype(kind).itemsize * 8, code_name,
+        dt = np.dtype(kind)
+        code_name = DATATYPE_BY_KIND[(dt.kind, dt.itemsize)][1]
+        out.append(PdoEntry(obj, sub, dt.itemsize * 8, code_name,
                             OBJECT_NAMES.get(obj, field_name.replace("_", " ").capitalize())))
     return Pdo(index, name, sm, tuple(out))
 

@@ -1,0 +1,282 @@
+"""A line of emulated ESCs, one per drive of a DriveEmulator, answering EtherCAT frames.
+
+handle_frame(frame) → reply frame (or None) does what the physical line does to a frame: every
+datagram passes every ESC in order, each executes what addresses it and updates data, working
+counter and (auto-increment/broadcast) ADP (WKC rules: ethercat.md §2.2):
+- read +1, write +1, read-write +1 read +2 write, per ESC; logical commands count once per direction
+  per ESC (not per FMMU); ARMW/FRMW: the addressed ESC reads (+1), the others write (+1);
+- broadcast reads OR their data into the frame; NOP is passed on untouched.
+
+Process data and the plant:
+- lockstep: an LRW/LWR that completes the outputs of at least one drive in OP advances the plant one
+  period (emulator.exchange) between the write and the read phase of the datagram, so its reply
+  carries the inputs sampled after that period;
+- realtime: fresh outputs are latched (emulator.set_outputs) after the frame; the server steps the
+  plant on its own clock (step_plant) and the inputs are refreshed after each step.
+A drive not in OP gets zero outputs (controlword 0: disable voltage). When the SM watchdog trips,
+emulator.communication_lost() is called once per loss of communication.
+
+Robustness: malformed frames are dropped and counted (stats["malformed"], per reason
+"malformed:<reason>"); a frame identical to the previous one (same bytes, so the same index: a SOEM
+retry after a late reply) gets the previous reply again without being executed twice.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+
+import numpy as np
+
+from transport import pdo
+
+from drive_emulator.ethercat import frame as fr
+from drive_emulator.ethercat.coe import CoeServer
+from drive_emulator.ethercat.device import drive_description
+from drive_emulator.ethercat.esc import OP, PREOP, SAFEOP, Esc
+from drive_emulator.ethercat.frame import Cmd
+from drive_emulator.ethercat.sii import build_sii
+
+log = logging.getLogger("hil.ethercat")
+CLOCKS = ("lockstep", "realtime")
+DUPLICATE_WINDOW_S = 0.5
+WATCHDOG_CHECK_S = 0.001
+
+
+class EscChain:
+    def __init__(self, emulator, clock: str = "lockstep", watchdog_timeout_s: float = 0.1,
+                 now=time.monotonic):
+        if clock not in CLOCKS:
+            raise ValueError(f"clock = {clock!r}; expected one of {CLOCKS}")
+        self.emulator = emulator
+        self.clock = clock
+        self.now = now
+        self.n = emulator.n_drives
+        self.description = drive_description(emulator.identity, watchdog_timeout_s)
+        self.escs: list[Esc] = []
+        for i in range(self.n):
+            # Identical drives carry identical EEPROMs (SOEM even copies the SII of an earlier slave
+            # with the same identity instead of reading it): the name is the device name, the serial
+            # number (SII 0x0E, = 0x1018:04) tells the drives apart.
+            sii = build_sii(self.description, serial=i + 1)
+            coe = CoeServer(emulator.object_dictionary(i), self.description.mbx_in[1], drive=i)
+            esc = Esc(i, self.n, self.description, sii, coe, now=now)
+            esc.on_state = self._state_changed
+            self.escs.append(esc)
+        self.stats: Counter = Counter()
+        self._last_request: bytes | None = None
+        self._last_reply: bytes | None = None
+        self._last_time = 0.0
+        self._communication_lost = False
+        self._outputs_changed = False
+        self._next_watchdog_check = 0.0
+        self.refresh_inputs()
+
+    # -- plant ------------------------------------------------------------------------------------
+    def _rx_records(self) -> np.ndarray:
+        return np.frombuffer(b"".join(esc.outputs() for esc in self.escs), dtype=pdo.RXPDO).copy()
+
+    def _set_inputs(self, tx: np.ndarray) -> None:
+        raw = np.ascontiguousarray(tx, dtype=pdo.TXPDO).tobytes()
+        size = pdo.TXPDO.itemsize
+        for i, esc in enumerate(self.escs):
+            esc.set_inputs(raw[i * size:(i + 1) * size])
+
+    def refresh_inputs(self) -> None:
+        self._set_inputs(self.emulator.inputs())
+
+    def step_plant(self) -> None:
+        """Realtime clock: one period with the latched outputs, then fresh inputs."""
+        self.emulator.step()
+        self.stats["plant_steps"] += 1
+        self.refresh_inputs()
+
+    def _state_changed(self, esc: Esc, old: int, new: int, watchdog: bool) -> None:
+        self.stats[f"al_{old}_to_{new}"] += 1
+        if new in (SAFEOP, OP) and old in (PREOP,):
+            self.refresh_inputs()
+        if new == OP:
+            self._communication_lost = False
+        if old == OP or new == OP:
+            self._outputs_changed = True  # safe outputs now (or the first real ones soon)
+
+    def poll(self, now: float | None = None) -> None:
+        """Watchdogs (checked at most every WATCHDOG_CHECK_S); call at least every few ms."""
+        now = self.now() if now is None else now
+        if self._outputs_changed and self.clock == "realtime":
+            self._outputs_changed = False
+            self.emulator.set_outputs(self._rx_records())
+        if now < self._next_watchdog_check:
+            return
+        self._next_watchdog_check = now + WATCHDOG_CHECK_S
+        tripped = [esc.position for esc in self.escs if esc.check_watchdog(now)]
+        if tripped:
+            self.stats["watchdog_trips"] += len(tripped)
+            log.warning("SM watchdog: no outputs for %.0f ms, drives %s → SAFE-OP + error 0x001B",
+                        self.escs[tripped[0]].watchdog_timeout_s() * 1e3, tripped)
+            if not self._communication_lost:
+                self._communication_lost = True
+                self.emulator.communication_lost()
+                self.stats["communication_lost"] += 1
+            self.refresh_inputs()
+            if self.clock == "realtime":
+                self._outputs_changed = False
+                self.emulator.set_outputs(self._rx_records())
+
+    # -- frames -----------------------------------------------------------------------------------
+    def handle_frame(self, frame) -> bytes | None:
+        self.stats["frames"] += 1
+        if fr.ethertype(frame) != fr.ETHERTYPE_ECAT:
+            self.stats["foreign"] += 1
+            return None
+        try:
+            datagrams = fr.parse_frame(frame)
+        except fr.MalformedFrame as error:
+            self.stats["malformed"] += 1
+            self.stats[f"malformed:{error.reason}"] += 1
+            return None
+        request = bytes(frame)
+        now = self.now()
+        if request == self._last_request and now - self._last_time < DUPLICATE_WINDOW_S:
+            self.stats["duplicates"] += 1
+            return self._last_reply
+        if any(d.circulating for d in datagrams):
+            self.stats["malformed"] += 1
+            self.stats["malformed:circulating"] += 1
+            return None
+        buf = bytearray(request)
+        fresh = False
+        try:
+            for d in datagrams:
+                fresh |= self._datagram(d, buf)
+            self.poll(now)
+            if fresh and self.clock == "realtime":
+                self.emulator.set_outputs(self._rx_records())
+                self._outputs_changed = False
+        except Exception:  # never let one frame take the server down
+            self.stats["errors"] += 1
+            log.exception("frame processing failed; frame dropped")
+            return None
+        buf[6:12] = fr.REPLY_SRC_MAC
+        reply = bytes(buf)
+        self._last_request, self._last_reply, self._last_time = request, reply, now
+        self.stats["replies"] += 1
+        return reply
+
+    def _datagram(self, d: fr.Datagram, buf: bytearray) -> bool:
+        """Execute one datagram on every ESC; True if it completed fresh outputs."""
+        cmd, off, n = d.cmd, d.data_offset, d.length
+        wkc = buf[d.wkc_offset] | buf[d.wkc_offset + 1] << 8
+        fresh = False
+        self.stats[f"cmd:{Cmd(cmd).name}"] += 1
+        if cmd == Cmd.NOP:
+            return False
+        if cmd in fr.LOGICAL:
+            wkc, fresh = self._logical(cmd, d.logical, buf, off, n, wkc)
+        elif cmd in fr.AUTO_INCREMENT or cmd in fr.BROADCAST:
+            adp = d.adp
+            for esc in self.escs:
+                if cmd in fr.BROADCAST:
+                    wkc += self._access(esc, cmd, d.ado, buf, off, n, broadcast=True)
+                elif cmd == Cmd.ARMW:
+                    wkc += self._rmw(esc, adp == 0, d.ado, buf, off, n)
+                elif adp == 0:
+                    wkc += self._access(esc, cmd, d.ado, buf, off, n)
+                adp = (adp + 1) & 0xFFFF
+            buf[d.offset + 2] = adp & 0xFF
+            buf[d.offset + 3] = adp >> 8
+        else:  # configured address
+            for esc in self.escs:
+                if cmd == Cmd.FRMW:
+                    wkc += self._rmw(esc, esc.addressed_by(d.adp), d.ado, buf, off, n)
+                elif esc.addressed_by(d.adp):
+                    wkc += self._access(esc, cmd, d.ado, buf, off, n)
+        wkc &= 0xFFFF
+        buf[d.wkc_offset] = wkc & 0xFF
+        buf[d.wkc_offset + 1] = wkc >> 8
+        return fresh
+
+    @staticmethod
+    def _put(buf: bytearray, off: int, data: bytes, broadcast: bool) -> None:
+        n = len(data)
+        if broadcast:
+            merged = int.from_bytes(buf[off:off + n], "little") | int.from_bytes(data, "little")
+            buf[off:off + n] = merged.to_bytes(n, "little")
+        else:
+            buf[off:off + n] = data
+
+    def _access(self, esc: Esc, cmd: int, ado: int, buf: bytearray, off: int, n: int,
+                broadcast: bool = False) -> int:
+        if cmd in fr.READS:
+            data = esc.read(ado, n)
+            if data is None:
+                return 0
+            self._put(buf, off, data, broadcast)
+            return 1
+        if cmd in fr.WRITES:
+            return 1 if esc.write(ado, bytes(buf[off:off + n])) else 0
+        # read-write: read the old content, write what arrived
+        incoming = bytes(buf[off:off + n])
+        data = esc.read(ado, n)
+        count = 0
+        if data is not None:
+            self._put(buf, off, data, broadcast)
+            count += 1
+        if esc.write(ado, incoming):
+            count += 2
+        return count
+
+    def _rmw(self, esc: Esc, reader: bool, ado: int, buf: bytearray, off: int, n: int) -> int:
+        if reader:
+            data = esc.read(ado, n)
+            if data is None:
+                return 0
+            buf[off:off + n] = data
+            return 1
+        return 1 if esc.write(ado, bytes(buf[off:off + n])) else 0
+
+    def _logical(self, cmd: int, address: int, buf: bytearray, off: int, n: int, wkc: int):
+        fresh = False
+        escs = self.escs
+        if cmd != Cmd.LRD:
+            inc = 2 if cmd == Cmd.LRW else 1
+            for esc in escs:
+                esc.outputs_fresh = False
+                if self._logical_write(esc, address, buf, off, n):
+                    wkc += inc
+                fresh |= esc.outputs_fresh
+            if fresh and self.clock == "lockstep":
+                self._set_inputs(self.emulator.exchange(self._rx_records()))
+                self.stats["plant_steps"] += 1
+        if cmd != Cmd.LWR:
+            for esc in escs:
+                if self._logical_read(esc, address, buf, off, n):
+                    wkc += 1
+        return wkc, fresh
+
+    @staticmethod
+    def _logical_write(esc: Esc, address: int, buf: bytearray, off: int, n: int) -> bool:
+        hit = False
+        end = address + n
+        for log_start, log_end, phys, kind in esc._fmmus():
+            if not kind & 0x02 or log_start >= end or address >= log_end:
+                continue
+            s, e = max(address, log_start), min(end, log_end)
+            if esc.write(phys + s - log_start, bytes(buf[off + s - address:off + e - address])):
+                hit = True
+        return hit
+
+    @staticmethod
+    def _logical_read(esc: Esc, address: int, buf: bytearray, off: int, n: int) -> bool:
+        hit = False
+        end = address + n
+        for log_start, log_end, phys, kind in esc._fmmus():
+            if not kind & 0x01 or log_start >= end or address >= log_end:
+                continue
+            s, e = max(address, log_start), min(end, log_end)
+            data = esc.read(phys + s - log_start, e - s)
+            if data is not None:
+                buf[off + s - address:off + e - address] = data
+                hit = True
+        return hit

@@ -1,0 +1,459 @@
+"""One emulated EtherCAT slave controller (ESC) with its slave firmware: register space, SII EEPROM
+interface, AL state machine, sync managers, FMMUs, mailbox with CoE, SM watchdog.
+
+Register map and behaviour follow what SOEM 1.4 (pysoem) uses, shared/reference/ethercat.md §2.3–2.10:
+- 8 KiB address space: registers below 0x1000, process RAM 0x1000–0x1FFF;
+- master-read-only registers (type, DL status, AL status/code, PDI control, SM status and PDI
+  control bytes, watchdog status) keep their value when written;
+- EEPROM reads complete synchronously (BUSY never set), 8-byte reads (0x0502 bit 6);
+- mailbox SM0 (master → slave) is processed as soon as its last byte is written; the reply goes to
+  SM1, which is "full" until the master has read its last byte; a read of an empty SM1 or a write
+  into a full SM0 is not executed and does not count in the WKC; repeat request (0x080E bit 1)
+  re-posts the last reply and is acknowledged in 0x080F bit 1;
+- process data SMs: inputs (SM3) are readable from SAFE-OP, outputs (SM2) writable in OP only (as a
+  slave stack enables them: SAFE-OP answers with WKC 1 per drive instead of 3); a write that covers
+  the last byte of SM2 completes the buffer: outputs fresh, and the watchdog is retriggered if the SM
+  control byte has bit 6 set;
+- SM watchdog: (0x0400 + 2) × 40 ns × 0x0420 without a complete SM2 write in OP → SAFE-OP + error,
+  AL status code 0x001B (0x0440 bit 0 cleared, 0x0442 counts);
+- FMMUs: byte-granular logical ↔ physical mapping (start/stop bits are not modelled; SOEM maps
+  byte-aligned PDOs byte-wise).
+Distributed clocks are not offered (0x0008 bit 2 clear); DC registers are plain memory.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections import deque
+from typing import Callable
+
+from drive_emulator.ethercat.coe import CoeServer
+from drive_emulator.ethercat.device import DeviceDescription
+
+MEM_SIZE = 0x2000
+PROCESS_RAM = 0x1000
+
+ESC_TYPE = 0x11
+ESC_FEATURES = 0x0001  # byte-oriented FMMU; bit 2 (DC) clear
+
+REG_STATION = 0x0010
+REG_ALIAS = 0x0012
+REG_DL_CONTROL = 0x0100
+REG_DL_STATUS = 0x0110
+REG_AL_CONTROL = 0x0120
+REG_AL_STATUS = 0x0130
+REG_AL_CODE = 0x0134
+REG_PDI_CONTROL = 0x0140
+REG_WD_DIVIDER = 0x0400
+REG_WD_PDI = 0x0410
+REG_WD_PD = 0x0420
+REG_WD_STATUS = 0x0440
+REG_WD_COUNTER = 0x0442
+REG_EEP_CONFIG = 0x0500
+REG_EEP_CONTROL = 0x0502
+REG_EEP_ADDRESS = 0x0504
+REG_EEP_DATA = 0x0508
+REG_FMMU = 0x0600
+REG_SM = 0x0800
+N_FMMU = 16
+N_SM = 16
+
+EEP_R64 = 0x0040
+EEP_CMD_READ = 1
+EEP_CMD_WRITE = 2
+
+INIT, PREOP, BOOT, SAFEOP, OP = 1, 2, 3, 4, 8
+AL_ERROR = 0x10
+STATE_NAMES = {INIT: "INIT", PREOP: "PRE-OP", BOOT: "BOOT", SAFEOP: "SAFE-OP", OP: "OP"}
+
+# AL status codes (ETG.1000.6 Table 11; SOEM ethercatprint.c).
+AL_INVALID_STATE_CHANGE = 0x0011
+AL_UNKNOWN_STATE = 0x0012
+AL_BOOTSTRAP_NOT_SUPPORTED = 0x0013
+AL_INVALID_MAILBOX_CONFIG = 0x0016
+AL_SM_WATCHDOG = 0x001B
+AL_INVALID_OUTPUT_CONFIG = 0x001D
+AL_INVALID_INPUT_CONFIG = 0x001E
+
+SM_FULL = 0x08
+
+
+def _read_only_mask() -> bytes:
+    ro = bytearray(PROCESS_RAM)
+    for start, end in ((0x0000, 0x0010), (REG_DL_STATUS, REG_DL_STATUS + 2), (REG_AL_STATUS, REG_AL_STATUS + 6),
+                       (REG_PDI_CONTROL, REG_PDI_CONTROL + 2), (REG_WD_STATUS, REG_WD_STATUS + 2)):
+        ro[start:end] = b"\x01" * (end - start)
+    for n in range(N_SM):
+        ro[REG_SM + 8 * n + 5] = 1  # status
+        ro[REG_SM + 8 * n + 7] = 1  # PDI control
+    return bytes(ro)
+
+
+READ_ONLY = _read_only_mask()
+
+
+def _overlaps(addr: int, end: int, start: int, stop: int) -> bool:
+    return addr < stop and start < end
+
+
+class Esc:
+    """ESC number `position` (0-based) of a chain of `chain_length`."""
+
+    def __init__(self, position: int, chain_length: int, desc: DeviceDescription, sii: bytes,
+                 coe: CoeServer, now: Callable[[], float] = time.monotonic):
+        self.position = position
+        self.chain_length = chain_length
+        self.desc = desc
+        self.sii = bytearray(sii)
+        self.coe = coe
+        self.now = now
+        self.mem = bytearray(MEM_SIZE)
+        self.on_state: Callable[[Esc, int, int, bool], None] = lambda esc, old, new, watchdog: None
+        self.outputs_fresh = False
+        self.watchdog_trips = 0
+        self._zero_outputs = bytes(desc.outputs_size)
+        self._sms_cache: list | None = None
+        self._pd_sms: dict | None = None
+        self._fmmu_cache: list | None = None
+        self._replies: deque[bytes] = deque()
+        self._last_reply: bytes | None = None
+        self._wd_last = 0.0
+        self._power_on()
+
+    # -- reset ------------------------------------------------------------------------------------
+    def _power_on(self) -> None:
+        m = self.mem
+        m[0x0000] = ESC_TYPE
+        m[0x0001] = 0x01  # revision
+        struct.pack_into("<H", m, 0x0002, 0x0001)  # build
+        m[0x0004], m[0x0005], m[0x0006], m[0x0007] = 8, 8, 8, 0x0F  # FMMUs, SMs, RAM KiB, ports 0/1 MII
+        struct.pack_into("<H", m, 0x0008, ESC_FEATURES)
+        struct.pack_into("<H", m, REG_ALIAS, struct.unpack_from("<H", self.sii, 8)[0])
+        struct.pack_into("<I", m, REG_DL_CONTROL, 0x00000001)
+        struct.pack_into("<H", m, REG_DL_STATUS, self._dl_status())
+        struct.pack_into("<H", m, REG_AL_CONTROL, INIT)
+        struct.pack_into("<H", m, REG_AL_STATUS, INIT)
+        struct.pack_into("<H", m, REG_PDI_CONTROL, struct.unpack_from("<H", self.sii, 0)[0])
+        struct.pack_into("<H", m, REG_WD_DIVIDER, 2498)
+        struct.pack_into("<H", m, REG_WD_PDI, 1000)
+        struct.pack_into("<H", m, REG_WD_PD, self.desc.watchdog_time)
+        struct.pack_into("<H", m, REG_WD_STATUS, 0x0001)
+        struct.pack_into("<H", m, REG_EEP_CONTROL, EEP_R64)
+
+    def _dl_status(self) -> int:
+        """PDI operational; port 0 link + communication; port 1 the same unless this is the last
+        ESC (loop closed); ports 2, 3 not implemented (closed)."""
+        status = 0x0001 | 0x0010 | 0x0200 | 0x1000 | 0x4000
+        if self.position < self.chain_length - 1:
+            status |= 0x0020 | 0x0800
+        else:
+            status |= 0x0400
+        return status
+
+    # -- addressing -------------------------------------------------------------------------------
+    @property
+    def station_address(self) -> int:
+        return self.mem[REG_STATION] | self.mem[REG_STATION + 1] << 8
+
+    def addressed_by(self, adp: int) -> bool:
+        """Configured-address match: station address, or the alias when DL control bit 24 is set."""
+        if adp == self.station_address:
+            return True
+        return bool(self.mem[REG_DL_CONTROL + 3] & 0x01) and adp == (self.mem[REG_ALIAS] | self.mem[REG_ALIAS + 1] << 8)
+
+    # -- AL state ---------------------------------------------------------------------------------
+    @property
+    def al_status(self) -> int:
+        return self.mem[REG_AL_STATUS]
+
+    @property
+    def state(self) -> int:
+        return self.mem[REG_AL_STATUS] & 0x0F
+
+    @property
+    def al_status_code(self) -> int:
+        return struct.unpack_from("<H", self.mem, REG_AL_CODE)[0]
+
+    def _set_status(self, status: int, code: int) -> None:
+        self.mem[REG_AL_STATUS] = status
+        struct.pack_into("<H", self.mem, REG_AL_CODE, code)
+
+    def _al_control(self) -> None:
+        value = self.mem[REG_AL_CONTROL]
+        requested, ack = value & 0x0F, bool(value & 0x10)
+        status = self.mem[REG_AL_STATUS]
+        current = status & 0x0F
+        if status & AL_ERROR:
+            if not ack:
+                return  # an error indication is held until the master acknowledges it
+            self._set_status(current, 0)
+        if requested == current:
+            return
+        code = self._transition_error(current, requested)
+        if code:
+            self._set_status(current | AL_ERROR, code)
+            return
+        self._enter(current, requested)
+
+    def _transition_error(self, current: int, requested: int) -> int:
+        if requested == INIT:
+            return 0
+        if requested == BOOT:
+            return AL_BOOTSTRAP_NOT_SUPPORTED
+        if requested not in (PREOP, SAFEOP, OP):
+            return AL_UNKNOWN_STATE
+        if requested == PREOP:
+            return self._check_mailbox() if current == INIT else 0
+        if requested == SAFEOP:
+            if current == PREOP:
+                return self._check_process_data()
+            return 0 if current == OP else AL_INVALID_STATE_CHANGE
+        return 0 if current == SAFEOP else AL_INVALID_STATE_CHANGE  # OP
+
+    def _check_mailbox(self) -> int:
+        for n, (start, size), direction in ((0, self.desc.mbx_out, 0x04), (1, self.desc.mbx_in, 0x00)):
+            s, length, control, active = self.sm_registers(n)
+            if not active or control & 0x0F != 0x02 | direction or length < 16 or s < PROCESS_RAM \
+                    or s + length > MEM_SIZE:
+                return AL_INVALID_MAILBOX_CONFIG
+        return 0
+
+    def _check_process_data(self) -> int:
+        out = self._buffered_sm(write=True)
+        if out is None or out[2] - out[1] != self.desc.outputs_size:
+            return AL_INVALID_OUTPUT_CONFIG
+        inp = self._buffered_sm(write=False)
+        if inp is None or inp[2] - inp[1] != self.desc.inputs_size:
+            return AL_INVALID_INPUT_CONFIG
+        return 0
+
+    def _enter(self, old: int, new: int, watchdog: bool = False) -> None:
+        self._set_status(new | (AL_ERROR if watchdog else 0), AL_SM_WATCHDOG if watchdog else 0)
+        if new == INIT:
+            self._mailbox_reset()
+        elif old == INIT and new == PREOP:
+            self._mailbox_reset()
+            self.coe.out_size = self.sm_registers(1)[1]
+        if new == OP:
+            self._wd_last = self.now()
+            self.mem[REG_WD_STATUS] |= 0x01
+        self.outputs_fresh = False
+        self.on_state(self, old, new, watchdog)
+
+    # -- watchdog ---------------------------------------------------------------------------------
+    def watchdog_timeout_s(self) -> float:
+        """0 when disabled."""
+        divider, = struct.unpack_from("<H", self.mem, REG_WD_DIVIDER)
+        ticks, = struct.unpack_from("<H", self.mem, REG_WD_PD)
+        return (divider + 2) * 40e-9 * ticks
+
+    def check_watchdog(self, now: float) -> bool:
+        """Trip the SM watchdog if it expired; True when it tripped now."""
+        if self.mem[REG_AL_STATUS] != OP:
+            return False
+        sm = self._buffered_sm(write=True)
+        if sm is None or not sm[3] & 0x40:
+            return False
+        timeout = self.watchdog_timeout_s()
+        if timeout <= 0 or now - self._wd_last <= timeout:
+            return False
+        self.watchdog_trips += 1
+        self.mem[REG_WD_STATUS] &= 0xFE
+        self.mem[REG_WD_COUNTER] = (self.mem[REG_WD_COUNTER] + 1) & 0xFF
+        self._enter(OP, SAFEOP, watchdog=True)
+        return True
+
+    # -- sync managers and FMMUs ------------------------------------------------------------------
+    def sm_registers(self, n: int) -> tuple[int, int, int, bool]:
+        start, length, control, _status, activate = struct.unpack_from("<HHBBB", self.mem, REG_SM + 8 * n)
+        return start, length, control, bool(activate & 0x01)
+
+    def _sms(self) -> list:
+        """Enabled SMs as (n, start, end, control)."""
+        if self._sms_cache is None:
+            sms = []
+            for n in range(N_SM):
+                start, length, control, active = self.sm_registers(n)
+                if active and length:
+                    sms.append((n, start, start + length, control))
+            self._sms_cache = sms
+        return self._sms_cache
+
+    def _buffered_sm(self, write: bool):
+        """The first enabled buffered SM of that direction (outputs: SM2, inputs: SM3), cached with
+        the SM list."""
+        if self._sms_cache is None or self._pd_sms is None:
+            found = {}
+            for sm in self._sms():
+                if sm[3] & 0x03 == 0x00:
+                    found.setdefault(sm[3] & 0x0C == 0x04, sm)
+            self._pd_sms = found
+        return self._pd_sms.get(write)
+
+    def _fmmus(self) -> list:
+        """Active FMMUs as (logical start, logical end, physical start, type)."""
+        if self._fmmu_cache is None:
+            fmmus = []
+            for n in range(N_FMMU):
+                log_start, length, _sb, _eb, phys, _pb, kind, active = struct.unpack_from(
+                    "<IHBBHBBB", self.mem, REG_FMMU + 16 * n)
+                if active & 0x01 and length:
+                    fmmus.append((log_start, log_start + length, phys, kind))
+            self._fmmu_cache = fmmus
+        return self._fmmu_cache
+
+    # -- physical access (what FP/AP/B commands and FMMUs do) -------------------------------------
+    def read(self, addr: int, n: int) -> bytes | None:
+        """Memory read by the master; None when not executed (no WKC increment)."""
+        end = addr + n
+        if end > MEM_SIZE:
+            return None
+        if end > PROCESS_RAM:
+            for sm in self._sms():
+                if _overlaps(addr, end, sm[1], sm[2]):
+                    return self._sm_read(sm, addr, end)
+        return bytes(self.mem[addr:end])
+
+    def write(self, addr: int, data) -> bool:
+        """Memory write by the master; False when not executed (no WKC increment)."""
+        end = addr + len(data)
+        if end > MEM_SIZE:
+            return False
+        if addr < PROCESS_RAM:
+            if end > PROCESS_RAM:
+                return False  # an access spanning registers and RAM: not modelled
+            self._write_registers(addr, end, data)
+            return True
+        for sm in self._sms():
+            if _overlaps(addr, end, sm[1], sm[2]):
+                return self._sm_write(sm, addr, end, data)
+        self.mem[addr:end] = data
+        return True
+
+    def _sm_read(self, sm, addr: int, end: int) -> bytes | None:
+        n, start, stop, control = sm
+        if control & 0x03 == 0x02:  # mailbox
+            status = REG_SM + 8 * n + 5
+            if control & 0x0C != 0x00 or not self.mem[status] & SM_FULL or self.state < PREOP:
+                return None
+            data = bytes(self.mem[addr:end])
+            if end >= stop:  # last byte read: the mailbox is empty again
+                self.mem[status] &= ~SM_FULL & 0xFF
+                if self._replies:
+                    self._post(self._replies.popleft())
+            return data
+        if control & 0x0C == 0x00:  # inputs
+            if self.state not in (SAFEOP, OP):
+                return None
+        elif self.state != OP:  # outputs read back
+            return None
+        return bytes(self.mem[addr:end])
+
+    def _sm_write(self, sm, addr: int, end: int, data) -> bool:
+        n, start, stop, control = sm
+        if control & 0x0C != 0x04:
+            return False  # the master cannot write a read-direction SM
+        if control & 0x03 == 0x02:  # mailbox
+            status = REG_SM + 8 * n + 5
+            if self.mem[status] & SM_FULL or self.state < PREOP:
+                return False
+            self.mem[addr:end] = data
+            if end >= stop:
+                request = bytes(self.mem[start:stop])
+                reply = self.coe.handle(request)  # the firmware reads SM0 at once: it stays empty
+                if reply is not None:
+                    self._post(reply)
+            return True
+        if self.state != OP:
+            return False
+        self.mem[addr:end] = data
+        if end >= stop:  # buffer complete
+            self.outputs_fresh = True
+            if control & 0x40:
+                self._wd_last = self.now()
+                self.mem[REG_WD_STATUS] |= 0x01
+        return True
+
+    # -- mailbox ----------------------------------------------------------------------------------
+    def _mailbox_reset(self) -> None:
+        self._replies.clear()
+        self._last_reply = None
+        for n in (0, 1):
+            self.mem[REG_SM + 8 * n + 5] &= ~SM_FULL & 0xFF
+        self.coe.reset()
+
+    def _post(self, reply: bytes) -> None:
+        start, length, _control, active = self.sm_registers(1)
+        status = REG_SM + 8 + 5
+        if not active or self.mem[status] & SM_FULL:
+            self._replies.append(reply)
+            return
+        data = reply[:length].ljust(length, b"\x00")
+        self.mem[start:start + length] = data
+        self.mem[status] |= SM_FULL
+        self._last_reply = reply
+
+    def _repeat_request(self) -> None:
+        activate = self.mem[REG_SM + 8 + 6]
+        pdi = REG_SM + 8 + 7
+        if (activate ^ self.mem[pdi]) & 0x02 == 0:
+            return
+        if self._last_reply is not None and not self.mem[REG_SM + 8 + 5] & SM_FULL:
+            self._post(self._last_reply)
+        self.mem[pdi] = (self.mem[pdi] & ~0x02 & 0xFF) | (activate & 0x02)
+
+    # -- registers --------------------------------------------------------------------------------
+    def _write_registers(self, addr: int, end: int, data) -> None:
+        mem = self.mem
+        ro = READ_ONLY[addr:end]
+        if any(ro):
+            old = bytes(mem[addr:end])
+            mem[addr:end] = data
+            for i, flag in enumerate(ro):
+                if flag:
+                    mem[addr + i] = old[i]
+        else:
+            mem[addr:end] = data
+        if _overlaps(addr, end, REG_FMMU, REG_FMMU + 16 * N_FMMU):
+            self._fmmu_cache = None
+        if _overlaps(addr, end, REG_SM, REG_SM + 8 * N_SM):
+            self._sms_cache = self._pd_sms = None
+            if _overlaps(addr, end, REG_SM + 8 + 6, REG_SM + 8 + 7):
+                self._repeat_request()
+        if _overlaps(addr, end, REG_EEP_CONTROL, REG_EEP_CONTROL + 2):
+            self._eeprom_command()
+        if _overlaps(addr, end, REG_AL_CONTROL, REG_AL_CONTROL + 2):
+            self._al_control()
+
+    def _eeprom_command(self) -> None:
+        mem = self.mem
+        command = mem[REG_EEP_CONTROL + 1] & 0x07
+        write_enable = mem[REG_EEP_CONTROL] & 0x01
+        address, = struct.unpack_from("<I", mem, REG_EEP_ADDRESS)
+        if command == EEP_CMD_READ:
+            start = 2 * address
+            chunk = bytes(self.sii[start:start + 8]) if start < len(self.sii) else b""
+            mem[REG_EEP_DATA:REG_EEP_DATA + 8] = chunk.ljust(8, b"\xff")
+        elif command == EEP_CMD_WRITE and write_enable:
+            start = 2 * address
+            if start + 2 > len(self.sii):
+                self.sii.extend(b"\xff" * (start + 2 - len(self.sii)))
+            self.sii[start:start + 2] = mem[REG_EEP_DATA:REG_EEP_DATA + 2]
+        # Done at once: not busy, no error; command bits read back as idle.
+        struct.pack_into("<H", mem, REG_EEP_CONTROL, EEP_R64)
+
+    # -- process data for the drive ---------------------------------------------------------------
+    def outputs(self) -> bytes:
+        """The RxPDO record the drive acts on: the SM2 buffer in OP, zeros (safe outputs) otherwise."""
+        if self.mem[REG_AL_STATUS] != OP:
+            return self._zero_outputs
+        sm = self._buffered_sm(write=True)
+        if sm is None:
+            return self._zero_outputs
+        return bytes(self.mem[sm[1]:sm[1] + self.desc.outputs_size])
+
+    def set_inputs(self, data: bytes) -> None:
+        sm = self._buffered_sm(write=False)
+        start = sm[1] if sm is not None else self.desc.inputs_start
+        self.mem[start:start + len(data)] = data

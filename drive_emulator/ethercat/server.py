@@ -1,0 +1,152 @@
+"""Serve a DriveEmulator as a line of EtherCAT slaves on a network interface (AF_PACKET, 0x88A4).
+
+    serve_ethercat(emulator, "hilecat1", clock="lockstep")
+
+Use it on an interface you created for it (a veth end, see veth.py), never on a NIC cabled to real
+drives. Needs CAP_NET_RAW (root). The master (pysoem/SOEM, unmodified) runs on the other veth end.
+
+Clocks:
+- lockstep: each LRW carrying outputs advances the plant one period (deterministic, as fast as the
+  master cycles); the loop wakes at least every 2 ms for the SM watchdog and stop requests;
+- realtime: the plant steps on its own deadline grid (period_s, absolute deadlines; missed ticks are
+  skipped and counted in stats["skipped_ticks"], never caught up in a burst) with the latched
+  outputs; frames are answered between steps.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import signal
+import socket
+import time
+
+from drive_emulator.ethercat.chain import CLOCKS, EscChain
+from drive_emulator.ethercat.frame import ETHERTYPE_ECAT
+
+log = logging.getLogger("hil.ethercat")
+LOCKSTEP_POLL_S = 0.002
+RCVBUF_BYTES = 1 << 20
+
+
+def open_socket(ifname: str) -> socket.socket:
+    """Raw EtherCAT socket bound to `ifname` (non-blocking)."""
+    try:
+        sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETHERTYPE_ECAT))
+    except PermissionError:
+        raise PermissionError("raw EtherCAT socket needs CAP_NET_RAW (run as root)") from None
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+        sock.bind((ifname, ETHERTYPE_ECAT))
+    except OSError as error:
+        sock.close()
+        raise OSError(f"cannot bind an EtherCAT socket to {ifname!r}: {error}") from None
+    sock.setblocking(False)
+    return sock
+
+
+class EthercatServer:
+    def __init__(self, emulator, ifname: str, clock: str = "lockstep", watchdog_timeout_s: float = 0.1):
+        if clock not in CLOCKS:
+            raise ValueError(f"clock = {clock!r}; expected one of {CLOCKS}")
+        self.emulator = emulator
+        self.ifname = ifname
+        self.clock = clock
+        self.chain = EscChain(emulator, clock=clock, watchdog_timeout_s=watchdog_timeout_s)
+        self.sock = open_socket(ifname)
+        self.stop_requested = False
+        self._buf = bytearray(2048)
+
+    @property
+    def stats(self):
+        return self.chain.stats
+
+    def _serve_pending(self, limit: int = 64) -> int:
+        """Answer the frames waiting on the socket (at most `limit`), without blocking."""
+        served = 0
+        view = memoryview(self._buf)
+        while served < limit:
+            try:
+                n = self.sock.recv_into(self._buf)
+            except BlockingIOError:
+                break
+            except InterruptedError:
+                continue
+            served += 1
+            reply = self.chain.handle_frame(view[:n])
+            if reply is not None:
+                try:
+                    self.sock.send(reply)
+                except OSError as error:  # e.g. the peer end went down
+                    self.chain.stats["send_errors"] += 1
+                    log.debug("send failed: %s", error)
+        return served
+
+    def _wait(self, timeout_s: float) -> bool:
+        try:
+            readable, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            return False
+        return bool(readable)
+
+    def serve(self, stop_event=None) -> dict:
+        """Serve until stop(), `stop_event.is_set()` or a signal (install_signal_handlers)."""
+        chain = self.chain
+        period_ns = int(round(self.emulator.period_s * 1e9))
+        deadline_ns = time.monotonic_ns() + period_ns
+        log.info("EtherCAT: %d ESCs on %s, clock %s", chain.n, self.ifname, self.clock)
+        while not self.stop_requested and not (stop_event is not None and stop_event.is_set()):
+            if self.clock == "lockstep":
+                if self._wait(LOCKSTEP_POLL_S):
+                    self._serve_pending()
+                chain.poll()
+                continue
+            remaining_ns = deadline_ns - time.monotonic_ns()
+            if remaining_ns > 0:
+                if self._wait(remaining_ns / 1e9):
+                    self._serve_pending(limit=8)
+                continue
+            missed = (-remaining_ns) // period_ns
+            if missed:
+                chain.stats["skipped_ticks"] += missed
+            deadline_ns += (missed + 1) * period_ns
+            chain.step_plant()
+            chain.poll()
+        return dict(chain.stats)
+
+    def stop(self) -> None:
+        self.stop_requested = True
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum, frame):
+            self.stop()
+        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGTERM, handler)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def serve_ethercat(emulator, ifname: str, clock: str = "lockstep", stop_event=None, *,
+                   watchdog_timeout_s: float = 0.1, install_signal_handlers: bool = False,
+                   ready_event=None, rt_priority: int | None = None) -> dict:
+    """Serve `emulator` on `ifname` until stopped; returns the counters (frames, replies, malformed,
+    duplicates, plant_steps, skipped_ticks, watchdog_trips, ...). `ready_event` (optional) is set
+    once the socket is bound. The process's garbage collector is frozen and disabled for the loop
+    (hil.rt.prepare_realtime); `rt_priority` also asks for SCHED_FIFO at that priority (root)."""
+    server = EthercatServer(emulator, ifname, clock=clock, watchdog_timeout_s=watchdog_timeout_s)
+    if install_signal_handlers:
+        server.install_signal_handlers()
+    from hil.rt import format_settings, prepare_realtime, restore
+
+    settings = prepare_realtime(priority=rt_priority)
+    log.info("EtherCAT server real-time settings:\n%s", format_settings(settings))
+    try:
+        if ready_event is not None:
+            ready_event.set()
+        stats = server.serve(stop_event)
+    finally:
+        server.close()
+        restore()
+    log.info("EtherCAT server on %s stopped: %s", ifname, stats)
+    return stats

@@ -1,0 +1,271 @@
+"""End to end over real EtherCAT frames: the drive emulator serving a veth end from its own
+process, unmodified pysoem (SOEM 1.4) on the other end. Needs root (veth, raw sockets); CI runs it
+as root, so these tests skip only when not root.
+
+    sudo .venv/bin/pytest -m root tests/test_ethercat.py
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from drive_emulator.ethercat import frame as fr
+from drive_emulator.ethercat.testing import (LONG_STRING, LONG_STRING_INDEX, WRITABLE_STRING_INDEX,
+                                             VethBus)
+from transport import cia402, pdo
+from transport.errors import LinkError, SdoAbort
+
+pysoem = pytest.importorskip("pysoem")
+
+pytestmark = [
+    pytest.mark.root,
+    pytest.mark.skipif(os.geteuid() != 0, reason="needs root for veth pairs and raw sockets"),
+]
+
+N = 6
+VENDOR, PRODUCT = 0x00000A1E, 0x00402001
+NAME = "hil CST drive"
+RATED_TORQUE_MNM = [248, 248, 158, 119, 119, 79]  # configs/arm6/drives.toml
+
+
+@pytest.fixture(scope="module")
+def bus():
+    with VethBus(clock="lockstep") as b:
+        yield b
+
+
+def _master(bus):
+    master = pysoem.Master()
+    master.open(bus.master_if)
+    return master
+
+
+def _close(master):
+    master.state = pysoem.INIT_STATE | pysoem.STATE_ACK
+    master.write_state()
+    master.close()
+
+
+def _enable(link, rx, max_cycles=50):
+    """Walk the CiA-402 state machine with the shared table until Operation enabled."""
+    states = []
+    for _ in range(max_cycles):
+        tx = link.exchange(rx)
+        state = [cia402.state_from_statusword(int(s)) for s in tx["statusword"]]
+        states.append(state[0])
+        if all(s == cia402.State.OPERATION_ENABLED for s in state):
+            return tx, states
+        command = cia402.command_towards_operation_enabled(state[0])
+        rx["controlword"] = cia402.CONTROLWORD_FOR[command]
+    raise AssertionError(f"not Operation enabled after {max_cycles} cycles: {states[-5:]}")
+
+
+def test_config_init_enumerates_the_drives_with_identity_and_name(bus):
+    master = _master(bus)
+    try:
+        assert master.config_init() == N
+        assert [s.name for s in master.slaves] == [NAME] * N
+        assert {(s.man, s.id, s.rev) for s in master.slaves} == {(VENDOR, PRODUCT, 1)}
+        assert master.state_check(pysoem.PREOP_STATE, 500_000) == pysoem.PREOP_STATE
+        # serial numbers tell the drives apart (SII 0x0E = 0x1018:04)
+        serials = [int.from_bytes(s.sdo_read(0x1018, 4), "little") for s in master.slaves]
+        assert serials == list(range(1, N + 1))
+    finally:
+        _close(master)
+
+
+def test_sdo_expedited_segmented_and_aborts_over_coe(bus):
+    master = _master(bus)
+    try:
+        assert master.config_init() == N
+        s0 = master.slaves[0]
+        assert [int.from_bytes(s.sdo_read(cia402.RATED_TORQUE, 0), "little") for s in master.slaves] == RATED_TORQUE_MNM
+        assert s0.sdo_read(0x1008, 0).decode() == NAME
+        s0.sdo_write(cia402.MODES_OF_OPERATION, 0, bytes([10]))
+        assert s0.sdo_read(cia402.MODES_OF_OPERATION, 0) == bytes([10])
+        s0.sdo_write(cia402.MAX_TORQUE, 0, struct.pack("<H", 1500))
+        assert s0.sdo_read(cia402.MAX_TORQUE, 0) == struct.pack("<H", 1500)
+        for index, sub, data, code in [
+            (0x1234, 0, None, 0x06020000),  # object does not exist
+            (cia402.RATED_TORQUE, 7, None, 0x06090011),  # subindex does not exist
+            (cia402.STATUSWORD, 0, b"\x01\x00", 0x06010002),  # read only
+            (cia402.MODES_OF_OPERATION, 0, bytes([8]), 0x06090030),  # CSP not supported
+        ]:
+            with pytest.raises(pysoem.SdoError) as info:
+                s0.sdo_read(index, sub) if data is None else s0.sdo_write(index, sub, data)
+            assert info.value.abort_code == code
+        # segmented upload (200 B > 112 B) and download (300 B > mailbox − 16)
+        assert s0.sdo_read(LONG_STRING_INDEX, 0).decode() == LONG_STRING
+        text = ("segmented-" * 30).encode()
+        s0.sdo_write(WRITABLE_STRING_INDEX, 0, text)
+        assert s0.sdo_read(WRITABLE_STRING_INDEX, 0, 400) == text
+        assert master.slaves[1].sdo_read(cia402.MAX_TORQUE, 0) == struct.pack("<H", 2000)
+        s0.sdo_write(cia402.MAX_TORQUE, 0, struct.pack("<H", 2000))
+    finally:
+        _close(master)
+
+
+def test_link_maps_pdos_reaches_op_and_enables_the_drives_over_pdo(bus):
+    from transport.ethercat_link import EthercatLink
+
+    link = EthercatLink(bus.master_if, N, VENDOR, PRODUCT,
+                        startup_writes=[(cia402.QUICK_STOP_OPTION_CODE, 0, 6)])
+    link.open()
+    try:
+        assert link.expected_wkc == 3 * N
+        assert link.rated_torque_mnm == RATED_TORQUE_MNM
+        assert link.drive_names == [f"{NAME} #{i}" for i in range(N)]
+        assert link.read_parameter(0, cia402.MODES_OF_OPERATION) == cia402.MODE_CST
+        assert link.read_parameter(3, cia402.QUICK_STOP_OPTION_CODE) == 6
+        with pytest.raises(SdoAbort) as info:  # i16 −1 reaches the drive, which refuses it
+            link.write_parameter(2, cia402.QUICK_STOP_OPTION_CODE, 0, -1)
+        assert info.value.code == 0x06090030
+        with pytest.raises(SdoAbort) as info:
+            link.read_parameter(0, 0x1234)
+        assert info.value.code == 0x06020000 and info.value.drive == 0
+        link.master.read_state()
+        assert all(s.state == pysoem.OP_STATE for s in link.master.slaves)
+
+        rx = pdo.rx_image(N)
+        rx["mode"] = cia402.MODE_CST
+        rx["controlword"] = 0x06
+        tx = link.exchange(rx)
+        assert all(cia402.state_from_statusword(int(s)) == cia402.State.READY_TO_SWITCH_ON for s in tx["statusword"])
+        assert list(tx["mode_display"]) == [cia402.MODE_CST] * N
+        tx, states = _enable(link, rx)
+        assert cia402.State.SWITCHED_ON in states
+        assert all(int(s) & 0x6F == 0x27 for s in tx["statusword"])
+        # torque acts on the plant: joint 2 driven hard for 50 cycles moves
+        p0 = tx["position"].copy()
+        rx["target_torque"][1] = 800
+        for _ in range(50):
+            tx = link.exchange(rx)
+        assert abs(int(tx["position"][1]) - int(p0[1])) > 100
+        assert tx["torque_actual"][1] > 0
+        rx["controlword"] = 0x00
+        link.exchange(rx)
+    finally:
+        link.close()
+    assert link.master is None
+
+
+def test_link_reports_a_wrong_bus_clearly(bus):
+    from transport.ethercat_link import EthercatLink
+
+    with pytest.raises(LinkError, match=r"found 6 slaves .* expected 5 drives"):
+        EthercatLink(bus.master_if, 5).open()
+    with pytest.raises(LinkError, match=r"vendor id 0x00000A1E, expected 0x00000002"):
+        EthercatLink(bus.master_if, N, expected_vendor=0x2).open()
+    with pytest.raises(LinkError, match="cannot open"):
+        EthercatLink("hil-no-such-if", N).open()
+
+
+def test_stopping_the_master_trips_the_sm_watchdog():
+    from transport.ethercat_link import EthercatLink
+
+    with VethBus(clock="lockstep", watchdog_timeout_s=0.1) as bus:
+        link = EthercatLink(bus.master_if, N, VENDOR, PRODUCT)
+        link.open()
+        try:
+            rx = pdo.rx_image(N)
+            rx["mode"] = cia402.MODE_CST
+            _enable(link, rx)
+            time.sleep(0.25)  # the master stops: no LRW for 250 ms > 100 ms
+            link.master.read_state()
+            assert [(s.state, s.al_status) for s in link.master.slaves] == [(pysoem.SAFEOP_STATE | pysoem.STATE_ERROR, 0x001B)] * N
+            assert pysoem.al_status_code_to_string(0x001B) in link.describe_states()
+            with pytest.raises(LinkError, match=r"working counter 6, expected 18"):
+                link.exchange(rx)
+            # the drives faulted on the loss of communication
+            tx = np.frombuffer(b"".join(s.input for s in link.master.slaves), dtype=pdo.TXPDO)
+            assert all(int(e) == 0x8130 for e in tx["error_code"])
+        finally:
+            link.close()
+        stats = bus.stop()
+    assert stats["watchdog_trips"] == N and stats["communication_lost"] == 1
+    assert stats["communication_faults"] == 1
+    assert stats.get("al_4_to_1", 0) == N  # close(): INIT with ack leaves SAFE-OP + error
+
+
+def test_realtime_clock_steps_the_plant_on_its_own():
+    from transport.ethercat_link import EthercatLink
+
+    with VethBus(n_drives=2, clock="realtime") as bus:
+        link = EthercatLink(bus.master_if, 2)
+        link.open()
+        try:
+            rx = pdo.rx_image(2)
+            rx["mode"] = cia402.MODE_CST
+            _enable(link, rx)
+            t0 = time.monotonic()
+            lost = 0
+            for _ in range(100):  # at 2 ms: the plant runs at 1 kHz regardless
+                try:
+                    link.exchange(rx)
+                except LinkError as error:  # a reply later than 2 ms on a loaded machine
+                    assert "working counter -1" in str(error)
+                    lost += 1
+                time.sleep(0.002)
+            elapsed = time.monotonic() - t0
+            assert lost <= 10
+        finally:
+            link.close()
+        stats = bus.stop()
+    steps = stats["plant_steps"] + stats.get("skipped_ticks", 0)
+    assert steps > 1000 * elapsed * 0.9  # ticks stepped or skipped as counted: the clock kept up
+    assert stats.get("watchdog_trips", 0) == 0
+
+
+def test_garbage_on_the_wire_is_counted_and_does_not_stop_the_server():
+    with VethBus(n_drives=1) as bus:
+        sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(fr.ETHERTYPE_ECAT))
+        sock.bind((bus.master_if, fr.ETHERTYPE_ECAT))
+        try:
+            good = fr.build_frame([(fr.Cmd.BRD, 1, 0, 0x0000, b"\x00\x00")], pad_to=60)
+            bad = [good[:14] + struct.pack("<H", 0x7FF | 0x1000) + good[16:],  # length beyond the frame
+                   good[:14] + struct.pack("<H", 12 | 0x5000) + good[16:],  # mailbox gateway type
+                   good[:22] + struct.pack("<H", 0x700) + good[24:]]  # datagram overruns
+            for frame in bad * 3:
+                sock.send(frame)
+            sock.send(good)
+            sock.settimeout(2.0)
+            reply = sock.recv(2048)
+            assert fr.parse_reply(reply)[0].wkc == 1
+            master = _master(bus)
+            try:
+                assert master.config_init() == 1
+            finally:
+                _close(master)
+        finally:
+            sock.close()
+        stats = bus.stop()
+    assert stats["malformed"] == 9
+
+
+def test_lrw_round_trip_bench_runs_at_1khz():
+    from drive_emulator.ethercat.bench import bench_lrw
+
+    with VethBus(clock="lockstep") as bus:
+        result = bench_lrw(bus.master_if, N, seconds=1.0)
+    assert result["cycles"] > 500 and result["rtt_p50_us"] < 2000
+    print("\nLRW bench (lockstep, 6 drives, 1 s):", result)
+
+
+def test_emulator_end_in_a_network_namespace():
+    from drive_emulator.ethercat.veth import list_netns
+
+    netns = f"hiltest{os.getpid() % 100000}"
+    with VethBus(n_drives=2, netns=netns) as bus:
+        assert netns in list_netns()
+        master = _master(bus)
+        try:
+            assert master.config_init() == 2
+        finally:
+            _close(master)
+    assert netns not in list_netns()

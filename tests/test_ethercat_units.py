@@ -1,0 +1,454 @@
+"""EtherCAT emulator units without root: frames, working counters, ESC registers and AL state
+machine, mailbox/CoE (incl. segmented transfers), SII/ESI generation, malformed frame counting.
+Frames are built here the way SOEM builds them and fed to EscChain.handle_frame in process."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+from drive_emulator.ethercat import frame as fr
+from drive_emulator.ethercat.chain import EscChain
+from drive_emulator.ethercat.coe import CoeServer
+from drive_emulator.ethercat.device import drive_description
+from drive_emulator.ethercat.esc import (AL_INVALID_MAILBOX_CONFIG, AL_INVALID_STATE_CHANGE,
+                                         AL_SM_WATCHDOG, OP, PREOP, SAFEOP)
+from drive_emulator.ethercat.esi import description_from_esi, esi_xml, write_esi
+from drive_emulator.ethercat.frame import Cmd
+from drive_emulator.ethercat.sii import build_sii, crc8, parse_sii
+from drive_emulator.ethercat.testing import LONG_STRING, LONG_STRING_INDEX, WRITABLE_STRING_INDEX, make_emulator
+from drive_emulator.objects import ObjectDictionary
+from transport import cia402, pdo
+
+N = 6
+IDENTITY = {"vendor_id": 0x00000A1E, "product_code": 0x00402001, "revision": 1, "name": "hil CST drive"}
+
+
+class FakeTime:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+class MiniMaster:
+    """Builds frames like SOEM and checks replies (index, length)."""
+
+    def __init__(self, chain: EscChain):
+        self.chain = chain
+        self.idx = 0
+
+    def send(self, *datagrams):
+        specs = []
+        for cmd, adp, ado, data in datagrams:
+            self.idx = (self.idx + 1) & 0xFF
+            specs.append((cmd, self.idx, adp, ado, data))
+        request = fr.build_frame(specs)
+        reply = self.chain.handle_frame(request)
+        assert reply is not None and len(reply) == len(request)
+        out = fr.parse_reply(reply)
+        assert [d.idx for d in out] == [s[1] for s in specs]
+        return out
+
+    def one(self, cmd, adp, ado, data):
+        d = self.send((cmd, adp, ado, data))[0]
+        return d.data, d.wkc
+
+    def fprd(self, station, ado, n):
+        return self.one(Cmd.FPRD, station, ado, bytes(n))
+
+    def fpwr(self, station, ado, data):
+        return self.one(Cmd.FPWR, station, ado, data)[1]
+
+    def lrw(self, address, data):
+        adp, ado = fr.logical_address(address)
+        return self.one(Cmd.LRW, adp, ado, data)
+
+    # -- SOEM-like bring-up ------------------------------------------------------------------------
+    def enumerate(self):
+        for i in range(N):
+            assert self.one(Cmd.APWR, (-i) & 0xFFFF, 0x0010, struct.pack("<H", 0x1001 + i))[1] == 1
+
+    def configure_mailbox(self, station):
+        sm = struct.pack("<HHI", 0x1000, 128, 0x00010026) + struct.pack("<HHI", 0x1080, 128, 0x00010022)
+        assert self.fpwr(station, 0x0800, sm) == 1
+
+    def request_state(self, station, state):
+        assert self.fpwr(station, 0x0120, struct.pack("<H", state)) == 1
+        data, _ = self.fprd(station, 0x0130, 6)
+        status, _, code = struct.unpack("<HHH", data)
+        return status, code
+
+    def configure_process_data(self, station, i):
+        self.fpwr(station, 0x0810, struct.pack("<HHI", 0x1100, 7, 0x00010064))
+        self.fpwr(station, 0x0818, struct.pack("<HHI", 0x1180, 15, 0x00010020))
+        out_fmmu = struct.pack("<IHBBHBBBxxx", 7 * i, 7, 0, 7, 0x1100, 0, 2, 1)
+        in_fmmu = struct.pack("<IHBBHBBBxxx", 7 * N + 15 * i, 15, 0, 7, 0x1180, 0, 1, 1)
+        self.fpwr(station, 0x0600, out_fmmu + in_fmmu)
+
+    def bring_to_op(self):
+        self.enumerate()
+        for i in range(N):
+            station = 0x1001 + i
+            self.configure_mailbox(station)
+            assert self.request_state(station, PREOP | 0x10)[0] == PREOP
+            self.configure_process_data(station, i)
+            assert self.request_state(station, SAFEOP)[0] == SAFEOP
+            assert self.request_state(station, OP)[0] == OP
+
+    # -- mailbox / SDO -----------------------------------------------------------------------------
+    def mailbox(self, station, payload, counter):
+        mbx = struct.pack("<HHBB", len(payload), 0, 0, 0x03 | counter << 4) + payload
+        assert self.fpwr(station, 0x1000, mbx.ljust(128, b"\x00")) == 1
+        status, wkc = self.fprd(station, 0x080D, 2)
+        assert wkc == 1 and status[0] & 0x08, "reply expected in SM1"
+        data, wkc = self.fprd(station, 0x1080, 128)
+        assert wkc == 1
+        length = struct.unpack_from("<H", data)[0]
+        return data[:6 + length]
+
+
+@pytest.fixture
+def emulator():
+    em = make_emulator(extra_objects=True)
+    yield em
+    em.close()
+
+
+@pytest.fixture
+def chain(emulator):
+    return EscChain(emulator)
+
+
+# -- frames ---------------------------------------------------------------------------------------
+def test_frame_roundtrip_and_more_follows_bit():
+    frame = fr.build_frame([(Cmd.BRD, 1, 0, 0x0000, b"\x00\x00"), (Cmd.FPRD, 2, 0x1001, 0x0130, bytes(6))],
+                           pad_to=60)
+    assert len(frame) == 60
+    dgs = fr.parse_frame(frame)
+    assert [(d.cmd, d.idx, d.length, d.more) for d in dgs] == [(Cmd.BRD, 1, 2, True), (Cmd.FPRD, 2, 6, False)]
+    assert dgs[1].adp == 0x1001 and dgs[1].ado == 0x0130
+
+
+@pytest.mark.parametrize("mangle, reason", [
+    (lambda f: f[:15], "short"),
+    (lambda f: f[:14] + struct.pack("<H", (len(f) - 16) | 4 << 12) + f[16:], "type"),
+    (lambda f: f[:14] + struct.pack("<H", 0x7FF | 1 << 12) + f[16:], "truncated"),
+    (lambda f: f[:22] + struct.pack("<H", 200) + f[24:], "datagram_length"),
+    (lambda f: f[:16] + b"\x20" + f[17:], "command"),
+    (lambda f: f[:14] + struct.pack("<H", 8 | 1 << 12) + f[16:], "datagram_header"),
+])
+def test_malformed_frames_are_rejected_with_a_reason(mangle, reason):
+    good = fr.build_frame([(Cmd.BRD, 1, 0, 0, b"\x00\x00")])
+    with pytest.raises(fr.MalformedFrame) as info:
+        fr.parse_frame(mangle(good))
+    assert info.value.reason == reason
+
+
+def test_malformed_frames_are_dropped_counted_and_the_chain_keeps_serving(chain):
+    good = fr.build_frame([(Cmd.BRD, 1, 0, 0, b"\x00\x00")])
+    bad = [good[:15], good[:22] + struct.pack("<H", 300) + good[24:], b"\x00" * 60, good[:-3]]
+    for frame in bad:
+        assert chain.handle_frame(frame) is None
+    foreign = bytearray(good)
+    foreign[12:14] = b"\x08\x00"  # IPv4
+    assert chain.handle_frame(bytes(foreign)) is None
+    assert chain.stats["malformed"] == 3 and chain.stats["foreign"] == 2  # 60 zero bytes: EtherType 0
+    assert fr.parse_reply(chain.handle_frame(good))[0].wkc == N
+
+
+# -- addressing and working counters ---------------------------------------------------------------
+def test_broadcast_read_counts_every_esc_and_increments_adp(chain):
+    m = MiniMaster(chain)
+    reply = m.send((Cmd.BRD, 0, 0x0000, b"\x00\x00"))[0]
+    assert reply.wkc == N and reply.adp == N
+    assert reply.data[0] == 0x11  # ESC type, ORed
+
+
+def test_auto_increment_addresses_position_and_configured_address_matches(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    data, wkc = m.one(Cmd.APRD, (-2) & 0xFFFF, 0x0010, b"\x00\x00")
+    assert wkc == 1 and struct.unpack("<H", data)[0] == 0x1003
+    data, wkc = m.fprd(0x1004, 0x0010, 2)
+    assert wkc == 1 and struct.unpack("<H", data)[0] == 0x1004
+    assert m.fprd(0x7777, 0x0010, 2)[1] == 0  # nobody
+    # 0x0008 features: DC not advertised
+    assert not m.fprd(0x1001, 0x0008, 2)[0][0] & 0x04
+
+
+def test_read_write_commands_count_three_and_read_only_registers_keep_their_value(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    data, wkc = m.one(Cmd.FPRW, 0x1001, 0x0200, b"\x34\x12")  # IRQ mask: plain register
+    assert wkc == 3 and data == b"\x00\x00"
+    assert m.fprd(0x1001, 0x0200, 2)[0] == b"\x34\x12"
+    assert m.fpwr(0x1001, 0x0000, b"\xaa\xbb") == 1  # ESC type is read-only
+    assert m.fprd(0x1001, 0x0000, 1)[0] == b"\x11"
+    assert m.fpwr(0x1001, 0x0130, b"\x08\x00") == 1  # AL status is read-only
+    assert m.fprd(0x1001, 0x0130, 1)[0] == b"\x01"
+    # ARMW: the addressed ESC (position 0) reads, the others write what it read
+    assert m.fpwr(0x1001, 0x0910, b"\x01\x02\x03\x04") == 1
+    data, wkc = m.one(Cmd.ARMW, 0, 0x0910, bytes(4))
+    assert wkc == N and data == b"\x01\x02\x03\x04"
+    assert m.fprd(0x1006, 0x0910, 4)[0] == b"\x01\x02\x03\x04"
+
+
+def test_eeprom_interface_reads_the_sii_synchronously(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    status, _ = m.fprd(0x1002, 0x0502, 2)
+    assert struct.unpack("<H", status)[0] & 0x0040  # 8-byte reads, never busy
+    assert m.fpwr(0x1002, 0x0502, struct.pack("<HHH", 0x0100, 0x0008, 0)) == 1
+    data, _ = m.fprd(0x1002, 0x0508, 8)
+    vendor, product = struct.unpack("<II", data)
+    assert (vendor, product) == (IDENTITY["vendor_id"], IDENTITY["product_code"])
+    m.fpwr(0x1002, 0x0502, struct.pack("<HHH", 0x0100, 0x000E, 0))
+    assert struct.unpack("<I", m.fprd(0x1002, 0x0508, 4)[0])[0] == 2  # serial = position + 1
+    m.fpwr(0x1002, 0x0502, struct.pack("<HHH", 0x0100, 0x7FF0, 0))
+    assert m.fprd(0x1002, 0x0508, 8)[0] == b"\xff" * 8
+    assert not struct.unpack("<H", m.fprd(0x1002, 0x0502, 2)[0])[0] & 0xF800  # no error bits
+
+
+# -- AL state machine ------------------------------------------------------------------------------
+def test_invalid_transition_sets_error_until_acknowledged(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    assert m.request_state(0x1001, OP) == (0x01 | 0x10, AL_INVALID_STATE_CHANGE)
+    assert m.request_state(0x1001, PREOP) == (0x11, AL_INVALID_STATE_CHANGE)  # held: no ack
+    assert m.request_state(0x1001, 0x01 | 0x10) == (0x01, 0)  # ack clears it
+
+
+def test_pre_op_needs_a_valid_mailbox_configuration(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    assert m.request_state(0x1001, PREOP) == (0x11, AL_INVALID_MAILBOX_CONFIG)
+    m.configure_mailbox(0x1001)
+    assert m.request_state(0x1001, PREOP | 0x10) == (PREOP, 0)
+
+
+def test_process_data_working_counter_by_state_and_lockstep_steps_once_per_lrw(chain, emulator):
+    m = MiniMaster(chain)
+    m.enumerate()
+    for i in range(N):
+        m.configure_mailbox(0x1001 + i)
+        m.request_state(0x1001 + i, PREOP | 0x10)
+        m.configure_process_data(0x1001 + i, i)
+        m.request_state(0x1001 + i, SAFEOP)
+    size = (7 + 15) * N
+    _, wkc = m.lrw(0, bytes(size))
+    assert wkc == N  # SAFE-OP: inputs only
+    for i in range(N):
+        m.request_state(0x1001 + i, OP)
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    rx["controlword"] = 0x06
+    cycle = emulator.cycle
+    data, wkc = m.lrw(0, rx.tobytes() + bytes(15 * N))
+    assert wkc == 3 * N and emulator.cycle == cycle + 1
+    tx = np.frombuffer(data[7 * N:], dtype=pdo.TXPDO)
+    assert all(cia402.state_from_statusword(int(s)) == cia402.State.READY_TO_SWITCH_ON for s in tx["statusword"])
+    # The same frame again (a retry with the same index): same reply, no second plant step.
+    request = fr.build_frame([(Cmd.LRW, 0x42, 0, 0, rx.tobytes() + bytes(15 * N))])
+    first = chain.handle_frame(request)
+    assert chain.handle_frame(request) == first
+    assert emulator.cycle == cycle + 2 and chain.stats["duplicates"] == 1
+    # LRD / LWR count once per direction per ESC
+    adp, ado = fr.logical_address(7 * N)
+    assert m.one(Cmd.LRD, adp, ado, bytes(15 * N))[1] == N
+    assert m.one(Cmd.LWR, 0, 0, rx.tobytes())[1] == N
+
+
+def test_sm_watchdog_trips_to_safe_op_with_0x001b_and_faults_the_drives_once(emulator):
+    clock = FakeTime()
+    chain = EscChain(emulator, watchdog_timeout_s=0.1, now=clock)
+    m = MiniMaster(chain)
+    m.bring_to_op()
+    faults = emulator.communication_faults
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    m.lrw(0, rx.tobytes() + bytes(15 * N))
+    clock.t += 0.09
+    chain.poll()
+    assert m.fprd(0x1001, 0x0130, 1)[0] == bytes([OP])
+    clock.t += 0.02
+    chain.poll()
+    for i in range(N):
+        status, _, code = struct.unpack("<HHH", m.fprd(0x1001 + i, 0x0130, 6)[0])
+        assert (status, code) == (SAFEOP | 0x10, AL_SM_WATCHDOG)
+    assert emulator.communication_faults == faults + 1
+    _, wkc = m.lrw(0, rx.tobytes() + bytes(15 * N))
+    assert wkc == N  # outputs refused, inputs still served
+    tx = np.frombuffer(m.lrw(0, bytes(22 * N))[0][7 * N:], dtype=pdo.TXPDO)
+    assert all(e == 0x8130 for e in tx["error_code"])
+
+
+# -- mailbox and CoE --------------------------------------------------------------------------------
+def _upload(index, sub):
+    return struct.pack("<HBHBI", 0x2000, 0x40, index, sub, 0)
+
+
+def test_mailbox_full_and_empty_rules(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    m.configure_mailbox(0x1001)
+    m.request_state(0x1001, PREOP | 0x10)
+    assert m.fprd(0x1001, 0x1080, 128)[1] == 0  # empty SM1: not executed
+    mbx = (struct.pack("<HHBB", 10, 0, 0, 0x13) + _upload(cia402.RATED_TORQUE, 0)).ljust(128, b"\x00")
+    assert m.fpwr(0x1001, 0x1000, mbx) == 1
+    assert m.fprd(0x1001, 0x080D, 1)[0][0] & 0x08
+    data, wkc = m.fprd(0x1001, 0x1080, 128)
+    assert wkc == 1 and data[8] == 0x43  # expedited upload of the u32 0x6076
+    assert not m.fprd(0x1001, 0x080D, 1)[0][0] & 0x08  # read → empty
+
+
+def test_sdo_expedited_normal_segmented_and_aborts(chain, emulator):
+    m = MiniMaster(chain)
+    m.enumerate()
+    m.configure_mailbox(0x1001)
+    m.request_state(0x1001, PREOP | 0x10)
+    counter = iter(range(1, 1000))
+
+    def request(payload):
+        return m.mailbox(0x1001, payload, next(counter) % 7 + 1)
+
+    reply = request(_upload(cia402.RATED_TORQUE, 0))
+    assert reply[8] == 0x43 and struct.unpack_from("<I", reply, 12)[0] == 248
+    # missing object, missing subindex: abort travels as an SDO request (service 2)
+    reply = request(_upload(0x1234, 0))
+    assert struct.unpack_from("<H", reply, 6)[0] >> 12 == 2 and reply[8] == 0x80
+    assert struct.unpack_from("<I", reply, 12)[0] == 0x06020000
+    assert struct.unpack_from("<I", request(_upload(cia402.RATED_TORQUE, 5)), 12)[0] == 0x06090011
+    # expedited download, range abort, read-only abort
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x2F, cia402.MODES_OF_OPERATION, 0, 10))
+    assert reply[8] == 0x60 and emulator.object_dictionary(0).read(cia402.MODES_OF_OPERATION, 0) == 10
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x2F, cia402.MODES_OF_OPERATION, 0, 8))
+    assert struct.unpack_from("<I", reply, 12)[0] == 0x06090030
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x2B, cia402.STATUSWORD, 0, 1))
+    assert struct.unpack_from("<I", reply, 12)[0] == 0x06010002
+    # complete access is not offered
+    assert struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x50, 0x1C12, 0, 0)), 12)[0] == 0x06010004
+    # segmented upload: 200 bytes = 112 in the initiate response + 88 in one segment
+    reply = request(_upload(LONG_STRING_INDEX, 0))
+    assert reply[8] == 0x41 and struct.unpack_from("<I", reply, 12)[0] == 200
+    data = reply[16:]
+    assert len(data) == 112
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x60, 0, 0, 0))
+    assert reply[8] & 0xE1 == 0x01  # last segment, toggle 0
+    data += reply[9:]
+    assert data.decode() == LONG_STRING
+    # a segment with the wrong toggle → abort 0x05030000
+    request(_upload(LONG_STRING_INDEX, 0))
+    assert struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x70, 0, 0, 0)), 12)[0] == 0x05030000
+    # segmented download: 300 bytes as SOEM sends them (112 + 119 + 69)
+    text = ("hil-" * 75).encode()
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x21, WRITABLE_STRING_INDEX, 0, 300) + text[:112])
+    assert reply[8] == 0x60
+    reply = request(struct.pack("<HB", 0x2000, 0x00) + text[112:231])
+    assert reply[8] == 0x20
+    reply = request(struct.pack("<HB", 0x2000, 0x11) + text[231:])
+    assert reply[8] == 0x30
+    assert emulator.object_dictionary(0).read(WRITABLE_STRING_INDEX, 0) == text.decode()
+
+
+def test_coe_server_repeated_counter_unknown_protocol_and_short_last_segment():
+    od = ObjectDictionary()
+    od.add_constant(0x2000, 0, "s", "str", "x" * 120)
+    server = CoeServer(od, out_size=128)
+    up = struct.pack("<HHBB", 10, 0, 0, 0x13) + _upload(0x2000, 0)
+    first = server.handle(up)
+    assert first is not None and server.handle(up) is None  # same counter: a repeat, not executed
+    seg = server.handle(struct.pack("<HHBB", 10, 0, 0, 0x23) + struct.pack("<HBHBI", 0x2000, 0x60, 0, 0, 0))
+    # 120 - 112 = 8 bytes: one last segment, no unused bytes
+    assert seg[8] == 0x01 and seg[9:17] == b"x" * 8
+    error = server.handle(struct.pack("<HHBB", 4, 0, 0, 0x34) + b"\x00\x00\x00\x00")  # FoE: not served
+    assert error[5] & 0x0F == 0x00 and struct.unpack_from("<H", error, 8)[0] == 0x0002
+
+
+# -- SII / ESI ---------------------------------------------------------------------------------------
+def test_sii_carries_what_soem_reads():
+    desc = drive_description(IDENTITY)
+    sii = parse_sii(build_sii(desc, serial=3))
+    assert sii["checksum_ok"] and sii["vendor_id"] == IDENTITY["vendor_id"]
+    assert sii["product_code"] == IDENTITY["product_code"] and sii["revision"] == 1 and sii["serial"] == 3
+    assert sii["mbx_out"] == (0x1000, 128) and sii["mbx_in"] == (0x1080, 128) and sii["mbx_proto"] == 0x0004
+    assert sii["name"] == "hil CST drive"
+    assert sii["general"]["coe_details"] == 0x01 and not sii["general"]["flags"] & 0x02  # no CA, LRW allowed
+    assert [(s["start"], s["length"], s["control"], s["enable"]) for s in sii["sm"]] == [
+        (0x1000, 128, 0x26, 1), (0x1080, 128, 0x22, 1), (0x1100, 7, 0x64, 1), (0x1180, 15, 0x20, 1)]
+    assert sii["fmmu"] == [1, 2, 3]
+    rx_entries = [e["index"] << 16 | e["subindex"] << 8 | e["bitlen"] for e in sii["rxpdo"][0]["entries"]]
+    tx_entries = [e["index"] << 16 | e["subindex"] << 8 | e["bitlen"] for e in sii["txpdo"][0]["entries"]]
+    assert rx_entries == pdo.mapping_entries(pdo.RXPDO_ENTRIES)
+    assert tx_entries == pdo.mapping_entries(pdo.TXPDO_ENTRIES)
+    assert sii["rxpdo"][0]["sm"] == 2 and sii["txpdo"][0]["sm"] == 3
+    # CRC-8 x^8+x^2+x+1, init 0xFF, no reflection, no final xor (IEC 61158-6-12 5.4, as IgH's
+    # sii_crc.c): appending the checksum leaves a zero remainder.
+    image = build_sii(desc)
+    assert crc8(image[:14] + image[14:15]) == 0 and crc8(b"") == 0xFF
+
+
+def test_esi_and_sii_share_one_description(tmp_path):
+    desc = drive_description(IDENTITY, watchdog_s=0.05)
+    path = write_esi(tmp_path / "hil_cst_drive.xml", desc)
+    back = description_from_esi(path.read_text())
+    assert back == desc
+    assert build_sii(back) == build_sii(desc)
+    text = path.read_text()
+    assert "#x00000A1E" in text and "<Reg0420>500</Reg0420>" in text and 'ControlByte="#x64"' in text
+
+
+def test_mailbox_repeat_request_reposts_the_lost_reply(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    m.configure_mailbox(0x1001)
+    m.request_state(0x1001, PREOP | 0x10)
+    reply = m.mailbox(0x1001, _upload(cia402.RATED_TORQUE, 0), 1)  # read once: SM1 empty again
+    assert not m.fprd(0x1001, 0x080D, 1)[0][0] & 0x08
+    # the master lost that read: toggle repeat request (0x080E bit 1), wait for the ack (0x080F bit 1)
+    status = m.fprd(0x1001, 0x080D, 2)[0]
+    assert m.fpwr(0x1001, 0x080D, bytes([status[0], status[1] ^ 0x02])) == 1
+    assert m.fprd(0x1001, 0x080F, 1)[0][0] & 0x02
+    assert m.fprd(0x1001, 0x080D, 1)[0][0] & 0x08
+    assert m.fprd(0x1001, 0x1080, 128)[0][:len(reply)] == reply
+
+
+def test_sdo_information_is_answered_with_an_sdo_info_error(chain):
+    m = MiniMaster(chain)
+    m.enumerate()
+    m.configure_mailbox(0x1001)
+    m.request_state(0x1001, PREOP | 0x10)
+    reply = m.mailbox(0x1001, struct.pack("<HBBH", 0x8000, 0x01, 0, 0), 1)  # get OD list
+    assert struct.unpack_from("<H", reply, 6)[0] >> 12 == 8 and reply[8] & 0x7F == 0x07
+
+
+def test_realtime_chain_latches_outputs_and_zeroes_them_when_leaving_op(emulator):
+    chain = EscChain(emulator, clock="realtime")
+    m = MiniMaster(chain)
+    m.bring_to_op()
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    rx["controlword"] = 0x06
+    rx["target_torque"] = np.arange(N) + 1
+    cycle = emulator.cycle
+    m.lrw(0, rx.tobytes() + bytes(15 * N))
+    assert emulator.cycle == cycle  # the server's clock steps the plant, not the frame
+    assert list(emulator.rx["target_torque"]) == list(range(1, N + 1))
+    chain.step_plant()
+    tx = np.frombuffer(m.lrw(0, rx.tobytes() + bytes(15 * N))[0][7 * N:], dtype=pdo.TXPDO)
+    assert cia402.state_from_statusword(int(tx["statusword"][0])) == cia402.State.READY_TO_SWITCH_ON
+    m.request_state(0x1003, SAFEOP)
+    chain.poll()
+    assert emulator.rx["target_torque"][2] == 0 and emulator.rx["target_torque"][3] == 4
+
+
+def test_veth_names_are_validated():
+    from drive_emulator.ethercat.veth import _check_name
+
+    for bad in ("", "x" * 16, "a/b", "a b"):
+        with pytest.raises(ValueError):
+            _check_name(bad)
+    _check_name("hilm0")

@@ -1,0 +1,346 @@
+"""The controller's link to CiA-402 CST drives on EtherCAT, through pysoem (SOEM 1.4), unmodified.
+
+Same interface as the ZeroMQ link (transport/link.py): open() brings the bus to OP, exchange() is one
+LRW cycle with a working-counter check, read_parameter()/write_parameter() are CoE SDO transfers,
+close() returns the bus to INIT. Works against real drives and against the emulated ESCs of
+drive_emulator/ethercat on a veth pair.
+
+open():
+1. pysoem Master.open(ifname), config_init() (GIL released): the number of slaves, vendor and
+   product codes are checked against what the caller expects;
+2. per drive, from SOEM's PRE-OP → SAFE-OP hook inside config_map(): 0x6060 := 10 (CST), read 0x6076
+   (rated torque), then the caller's startup writes;
+3. config_map() (CoE PDO assignment/mapping read by SOEM), process image sizes checked against
+   transport/pdo.py, SAFE-OP checked;
+4. OP requested while process data is exchanged (zero torque, controlword 0), until every drive
+   reports OP. Any failure reads the AL status and names each drive's AL status code.
+
+The PDO image layout is transport/pdo.py's; exchange() takes and returns numpy records.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Iterable
+
+import numpy as np
+
+from transport import cia402, pdo
+from transport.errors import LinkError, SdoAbort
+
+log = logging.getLogger("hil.ethercat_link")
+
+# Object types the master knows (CiA 301/402), for encoding writes and sign-extending reads.
+# (index, subindex or None for every subindex) → numpy kind or "str".
+KNOWN_TYPES: dict[tuple[int, int | None], str] = {
+    (0x1000, 0): "<u4", (0x1008, 0): "str", (0x1009, 0): "str", (0x100A, 0): "str",
+    (0x1018, 0): "<u1", (0x1018, None): "<u4",
+    (0x1C00, 0): "<u1", (0x1C00, None): "<u1", (0x1C12, 0): "<u1", (0x1C12, None): "<u2",
+    (0x1C13, 0): "<u1", (0x1C13, None): "<u2",
+    (pdo.RXPDO_INDEX, 0): "<u1", (pdo.RXPDO_INDEX, None): "<u4",
+    (pdo.TXPDO_INDEX, 0): "<u1", (pdo.TXPDO_INDEX, None): "<u4",
+    (0x6007, 0): "<i2",  # abort connection option code
+    (cia402.QUICK_STOP_OPTION_CODE, 0): "<i2",
+    (0x605E, 0): "<i2",  # fault reaction option code
+    (cia402.MAX_TORQUE, 0): "<u2",
+    (cia402.RATED_TORQUE, 0): "<u4",
+    (cia402.POSITION_ENCODER_RESOLUTION, 0): "<u1", (cia402.POSITION_ENCODER_RESOLUTION, None): "<u4",
+    (cia402.GEAR_RATIO, 0): "<u1", (cia402.GEAR_RATIO, None): "<u4",
+    (cia402.SUPPORTED_DRIVE_MODES, 0): "<u4",
+}
+for _name, _kind, _index, _sub in pdo.RXPDO_ENTRIES + pdo.TXPDO_ENTRIES:
+    KNOWN_TYPES[(_index, _sub)] = _kind
+
+RX_SIZE = pdo.RXPDO.itemsize
+TX_SIZE = pdo.TXPDO.itemsize
+
+
+def object_type(index: int, subindex: int) -> str | None:
+    return KNOWN_TYPES.get((index, subindex)) or KNOWN_TYPES.get((index, None))
+
+
+def _pysoem():
+    try:
+        import pysoem
+    except ImportError as error:  # pragma: no cover - pysoem is a dependency
+        raise LinkError(f"pysoem is not installed ({error}); pip install pysoem==1.1.13") from None
+    return pysoem
+
+
+class EthercatLink:
+    """Master side of the bus. `startup_writes`: (index, subindex, value) written to every drive
+    in PRE-OP after 0x6060 = 10, or a dict {drive: [(index, subindex, value), ...]} per drive.
+    `drive_names`: the joints in bus order (SOEM reports the device name of each slave, which is
+    the same for identical drives); default "<device name> #<position>"."""
+
+    def __init__(self, ifname: str, expected_drives: int, expected_vendor: int | None = None,
+                 expected_product: int | None = None, *, drive_names: list[str] | None = None,
+                 startup_writes: Iterable | dict | None = None, receive_timeout_us: int = 2000,
+                 state_timeout_s: float = 5.0, release_gil: bool = True):
+        if expected_drives < 1:
+            raise ValueError(f"expected_drives must be >= 1, got {expected_drives}")
+        if drive_names is not None and len(drive_names) != expected_drives:
+            raise ValueError(f"{len(drive_names)} drive names for {expected_drives} drives")
+        self.ifname = ifname
+        self.expected_drives = expected_drives
+        self.expected_vendor = expected_vendor
+        self.expected_product = expected_product
+        self.startup_writes = startup_writes or ()
+        self.receive_timeout_us = int(receive_timeout_us)
+        self.state_timeout_s = float(state_timeout_s)
+        self.release_gil = release_gil
+        self.n_drives = expected_drives
+        self.drive_names: list[str] = list(drive_names) if drive_names else []
+        self._given_names = drive_names is not None
+        self.slave_names: list[str] = []
+        self.rated_torque_mnm: list[int] = [0] * expected_drives
+        self.master = None
+        self.expected_wkc = 0
+        self.cycles = 0
+        self.wkc_errors = 0
+        self._hook_errors: list[BaseException] = []
+
+    # -- bring-up -------------------------------------------------------------------------------
+    def open(self) -> None:
+        pysoem = _pysoem()
+        if self.master is not None:
+            raise LinkError("link is open already")
+        master = pysoem.Master()
+        try:
+            master.open(self.ifname)
+        except ConnectionError as error:
+            raise LinkError(f"{self.ifname}: cannot open the interface for EtherCAT ({error}); "
+                            f"does it exist, and do you have CAP_NET_RAW (root)?") from None
+        self.master = master
+        try:
+            self._config_init()
+            self.config_map()
+            self._to_op()
+        except BaseException:
+            self.close()
+            raise
+
+    def _config_init(self) -> None:
+        master = self.master
+        found = master.config_init(release_gil=self.release_gil)
+        if found <= 0:
+            raise LinkError(f"{self.ifname}: no EtherCAT slave answered (config_init returned {found}); "
+                            f"is the line connected / the emulator serving the other veth end?")
+        slaves = master.slaves
+        self.slave_names = [s.name for s in slaves]
+        if len(slaves) != self.expected_drives:
+            raise LinkError(f"{self.ifname}: found {len(slaves)} slaves ({', '.join(self.slave_names)}), "
+                            f"expected {self.expected_drives} drives")
+        for i, s in enumerate(slaves):
+            if self.expected_vendor is not None and s.man != self.expected_vendor:
+                raise LinkError(f"{self.ifname}: slave {i} ({s.name}) has vendor id 0x{s.man:08X}, "
+                                f"expected 0x{self.expected_vendor:08X}")
+            if self.expected_product is not None and s.id != self.expected_product:
+                raise LinkError(f"{self.ifname}: slave {i} ({s.name}) has product code 0x{s.id:08X}, "
+                                f"expected 0x{self.expected_product:08X}")
+        if not self._given_names:
+            self.drive_names = [f"{name} #{i}" for i, name in enumerate(self.slave_names)]
+        for i, s in enumerate(slaves):
+            s.config_func = self._setup_hook
+
+    def _startup_writes_for(self, drive: int) -> list:
+        if isinstance(self.startup_writes, dict):
+            return list(self.startup_writes.get(drive, ()))
+        return list(self.startup_writes)
+
+    def _setup_hook(self, drive: int) -> None:
+        """SOEM's PRE-OP → SAFE-OP hook, called inside config_map (pysoem passes the 0-based
+        position)."""
+        try:
+            self.write_parameter(drive, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
+            self.rated_torque_mnm[drive] = int(self.read_parameter(drive, cia402.RATED_TORQUE, 0))
+            for index, sub, value in self._startup_writes_for(drive):
+                self.write_parameter(drive, index, sub, value)
+        except BaseException as error:  # pysoem re-raises it from config_map()
+            self._hook_errors.append(error)
+            raise
+
+    def config_map(self) -> int:
+        pysoem = _pysoem()
+        self._hook_errors = []
+        try:
+            size = self.master.config_map()
+        except pysoem.ConfigMapError as error:
+            details = "; ".join(self._describe_mailbox_error(e) for e in error.error_list)
+            raise LinkError(f"{self.ifname}: PDO mapping failed: {details}") from None
+        except (SdoAbort, LinkError):
+            raise
+        except Exception as error:
+            if self._hook_errors:
+                raise self._hook_errors[0] from None
+            raise LinkError(f"{self.ifname}: PDO mapping failed: {error!r}") from None
+        for i, s in enumerate(self.master.slaves):
+            out_len, in_len = len(s.output), len(s.input)
+            if (out_len, in_len) != (RX_SIZE, TX_SIZE):
+                raise LinkError(f"{self.ifname}: drive {i} maps {out_len} output / {in_len} input bytes, "
+                                f"this link expects {RX_SIZE} / {TX_SIZE} (transport/pdo.py)")
+        self.expected_wkc = self.master.expected_wkc
+        if self.master.state_check(_pysoem().SAFEOP_STATE, 50_000) != _pysoem().SAFEOP_STATE:
+            self._wait_state(_pysoem().SAFEOP_STATE, self.state_timeout_s, exchange=False)
+        return size
+
+    def _to_op(self) -> None:
+        pysoem = _pysoem()
+        rx = pdo.rx_image(self.n_drives)
+        rx["mode"] = cia402.MODE_CST
+        self._write_outputs(rx)
+        # Inputs valid in SAFE-OP; exchange once before asking for OP (drives may require it).
+        self.master.send_processdata(release_gil=self.release_gil)
+        self.master.receive_processdata(self.receive_timeout_us, release_gil=self.release_gil)
+        self.master.state = pysoem.OP_STATE
+        self.master.write_state()
+        self._wait_state(pysoem.OP_STATE, self.state_timeout_s, exchange=True)
+        self.cycles = 0
+
+    def _wait_state(self, state: int, timeout_s: float, exchange: bool) -> None:
+        pysoem = _pysoem()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if exchange:
+                self.master.send_processdata(release_gil=self.release_gil)
+                self.master.receive_processdata(self.receive_timeout_us, release_gil=self.release_gil)
+            if self.master.state_check(state, 1000) == state:
+                return
+            if time.monotonic() > deadline:
+                break
+            if not exchange:
+                time.sleep(0.001)
+        self.master.read_state()
+        raise LinkError(f"{self.ifname}: {_state_name(state)} not reached within {timeout_s:.1f} s: "
+                        + self.describe_states())
+
+    # -- diagnostics ----------------------------------------------------------------------------
+    def describe_states(self) -> str:
+        """Each drive's AL state and AL status code, as text (reads the states first)."""
+        pysoem = _pysoem()
+        if self.master is None:
+            return "link not open"
+        self.master.read_state()
+        parts = []
+        for i, s in enumerate(self.master.slaves):
+            code = s.al_status
+            text = f"drive {i}: {_state_name(s.state)}"
+            if code:
+                text += f", AL status code 0x{code:04X} ({pysoem.al_status_code_to_string(code)})"
+            parts.append(text)
+        return "; ".join(parts)
+
+    @staticmethod
+    def _describe_mailbox_error(error) -> str:
+        if hasattr(error, "abort_code"):
+            return (f"drive {error.slave_pos - 1}: SDO 0x{error.index:04X}:{error.subindex:02X} abort "
+                    f"0x{error.abort_code:08X} ({error.desc})")
+        if hasattr(error, "desc"):
+            return f"drive {error.slave_pos - 1}: mailbox error {error.error_code} ({error.desc})"
+        if hasattr(error, "error_code"):
+            return f"drive {error.slave_pos - 1}: packet error {error.error_code}"
+        return repr(error)
+
+    # -- acyclic --------------------------------------------------------------------------------
+    def _slave(self, drive: int):
+        if self.master is None or not self.master.slaves:
+            raise LinkError("link is not open: call open() first")
+        if not 0 <= drive < len(self.master.slaves):
+            raise LinkError(f"drive {drive} out of range 0..{len(self.master.slaves) - 1}")
+        return self.master.slaves[drive]
+
+    def _sdo(self, call, drive: int, index: int, subindex: int, *args):
+        pysoem = _pysoem()
+        try:
+            return call(index, subindex, *args, release_gil=self.release_gil)
+        except pysoem.SdoError as error:
+            raise SdoAbort(error.abort_code, index, subindex, drive, detail=error.desc) from None
+        except pysoem.WkcError as error:
+            raise LinkError(f"drive {drive}: SDO 0x{index:04X}:{subindex:02X}: no answer from the drive "
+                            f"(working counter {error.wkc}); mailbox timeout?") from None
+        except (pysoem.MailboxError, pysoem.PacketError) as error:
+            raise LinkError(f"SDO 0x{index:04X}:{subindex:02X}: {self._describe_mailbox_error(error)}") from None
+
+    def read_parameter(self, drive: int, index: int, subindex: int = 0):
+        slave = self._slave(drive)
+        data = self._sdo(slave.sdo_read, drive, index, subindex)
+        kind = object_type(index, subindex)
+        if kind == "str":
+            return bytes(data).rstrip(b"\x00").decode("utf-8", "replace")
+        signed = kind is not None and kind[1] == "i"
+        return int.from_bytes(bytes(data), "little", signed=signed)
+
+    def write_parameter(self, drive: int, index: int, subindex: int, value) -> None:
+        slave = self._slave(drive)
+        kind = object_type(index, subindex)
+        if isinstance(value, (bytes, bytearray)):
+            data = bytes(value)
+        elif kind == "str" or isinstance(value, str):
+            data = str(value).encode()
+        else:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise TypeError(f"0x{index:04X}:{subindex:02X}: value must be an integer, got {value!r}")
+            value = int(value)
+            if kind is not None:
+                size, signed = np.dtype(kind).itemsize, np.dtype(kind).kind == "i"
+            else:  # unknown object: learn its size from the drive
+                size, signed = len(self._sdo(slave.sdo_read, drive, index, subindex)), value < 0
+            try:
+                data = value.to_bytes(size, "little", signed=signed or value < 0)
+            except OverflowError:
+                raise SdoAbort(0x06090030, index, subindex, drive,
+                               detail=f"{value} does not fit {size} bytes") from None
+        self._sdo(slave.sdo_write, drive, index, subindex, data)
+
+    # -- cyclic ---------------------------------------------------------------------------------
+    def _write_outputs(self, rx: np.ndarray) -> None:
+        raw = np.ascontiguousarray(rx, dtype=pdo.RXPDO).tobytes()
+        for i, s in enumerate(self.master.slaves):
+            s.output = raw[i * RX_SIZE:(i + 1) * RX_SIZE]
+
+    def exchange(self, rx: np.ndarray) -> np.ndarray:
+        if self.master is None:
+            raise LinkError("link is not open: call open() first")
+        if rx.shape != (self.n_drives,):
+            raise ValueError(f"rx must be {self.n_drives} RxPDO records, got shape {rx.shape}")
+        self._write_outputs(rx)
+        self.master.send_processdata(release_gil=self.release_gil)
+        wkc = self.master.receive_processdata(self.receive_timeout_us, release_gil=self.release_gil)
+        self.cycles += 1
+        if wkc != self.expected_wkc:
+            self.wkc_errors += 1
+            what = "no frame came back" if wkc < 0 else "drives did not all exchange process data"
+            raise LinkError(f"{self.ifname}: cycle {self.cycles}: working counter {wkc}, expected "
+                            f"{self.expected_wkc} ({what}); {self.describe_states()}",
+                            ) from None
+        return np.frombuffer(b"".join(s.input for s in self.master.slaves), dtype=pdo.TXPDO).copy()
+
+    # -- shutdown -------------------------------------------------------------------------------
+    def close(self) -> None:
+        master, self.master = self.master, None
+        if master is None:
+            return
+        pysoem = _pysoem()
+        try:
+            if master.slaves:
+                master.state = pysoem.INIT_STATE | pysoem.STATE_ACK  # ack: also leaves an error state
+                master.write_state()
+                master.state_check(pysoem.INIT_STATE, 500_000)
+        except Exception as error:  # the bus may be gone; closing must still release the socket
+            log.warning("%s: returning to INIT failed: %s", self.ifname, error)
+        finally:
+            master.close()
+
+    def __enter__(self):
+        self.open()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _state_name(state: int) -> str:
+    names = {1: "INIT", 2: "PRE-OP", 3: "BOOT", 4: "SAFE-OP", 8: "OP"}
+    base = names.get(state & 0x0F, f"state 0x{state & 0x0F:X}")
+    return base + (" + ERROR" if state & 0x10 else "")
