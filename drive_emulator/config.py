@@ -23,6 +23,13 @@ DRIVE_KEYS = {
     "fc": (0.0, 0.0, 1000.0),
     "fo": (0.0, -1000.0, 1000.0),
     "stribeck_velocity_rad_s": (0.01, 1e-6, 10.0),
+    # Beyond model (4): what a harmonic-drive joint also does, so identification leaves a residual.
+    "stiction_nm": (0.0, 0.0, 1000.0),  # extra breakaway friction, fading as exp(-(qd/v_s)^2)
+    "stiction_velocity_rad_s": (0.02, 1e-6, 10.0),
+    "load_friction_coefficient": (0.0, 0.0, 1.0),  # friction grows with the transmitted torque
+    "ripple_nm": (0.0, 0.0, 1000.0),  # gear torque ripple amplitude
+    "ripple_cycles_per_rev": (0.0, 0.0, 10000.0),  # harmonic drive: twice the gear ratio
+    "ripple_phase_rad": (0.0, -100.0, 100.0),
     "joint_damping_nms": (0.0, 0.0, 1000.0),
     "overspeed_factor": (1.5, 1.0, 100.0),  # fault above this × the URDF velocity limit
 }
@@ -50,6 +57,12 @@ class DriveParameters:
     fc: float
     fo: float
     stribeck_velocity_rad_s: float
+    stiction_nm: float
+    stiction_velocity_rad_s: float
+    load_friction_coefficient: float
+    ripple_nm: float
+    ripple_cycles_per_rev: float
+    ripple_phase_rad: float
     joint_damping_nms: float
     overspeed_factor: float
     velocity_limit_rad_s: float = np.inf

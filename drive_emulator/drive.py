@@ -20,6 +20,7 @@ ERROR_UNSUPPORTED_MODE = 0x6320  # parameter error: mode of operation not suppor
 QUICK_STOP_OPTIONS = {0, 1, 2, 3, 5, 6, 7}  # 4 and 8 need a current/voltage limit loop the emulator lacks
 QUICK_STOP_STAY = {5, 6, 7}  # stay in Quick stop active when the motion has stopped (transition 16 allowed)
 STANDSTILL_RAD_S = 0.01  # below this the quick-stop ramp is complete and the brake engages
+QUICK_STOP_TIMEOUT_S = 1.0  # the brake engages at the latest this long after a quick stop began
 
 
 class Drive:

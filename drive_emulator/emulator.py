@@ -13,7 +13,12 @@ What happens in one period, in order (as in a drive sampling at the SYNC event):
 3. the motor torque is the delayed target + offset in per mille, saturated at 0x6072, when the drive
    is in Operation enabled in CST; a quick-stop ramp brakes with a velocity loop; otherwise the
    brake holds the joint;
-4. the plant steps with motor torque − friction (paper's model (4));
+4. the plant steps with motor torque − friction − ripple. Friction is the paper's model (4) plus
+   what model (4) leaves out on a real harmonic-drive joint, each configurable and zero if unset:
+   breakaway (Stribeck) friction fs·exp(−(q̇/v_s)²)·sign(q̇), load-dependent friction
+   μ·|τ_motor|·sign(q̇) (meshing friction grows with the transmitted torque, so an unmodelled payload
+   also changes friction), and a position-periodic torque ripple a·sin(k·q + φ) (the gear's
+   kinematic error, k = 2·N cycles per joint revolution);
 5. position, velocity and torque actual are sampled, quantised to drive units, noise added.
 """
 
@@ -25,7 +30,8 @@ from transport import cia402, pdo
 from transport.scaling import DriveScaling
 
 from drive_emulator.config import EmulatorConfig
-from drive_emulator.drive import ERROR_COMMUNICATION, ERROR_OVERSPEED, STANDSTILL_RAD_S, Drive
+from drive_emulator.drive import (ERROR_COMMUNICATION, ERROR_OVERSPEED, QUICK_STOP_TIMEOUT_S,
+                                  STANDSTILL_RAD_S, Drive)
 from drive_emulator.objects import ObjectDictionary
 from drive_emulator.plant import Payload, Plant, PlantConfig
 
@@ -53,6 +59,12 @@ class DriveEmulator:
         self.fv1, self.fv2 = config.array("fv1"), config.array("fv2")
         self.fc, self.fo = config.array("fc"), config.array("fo")
         self.stribeck_velocity = config.array("stribeck_velocity_rad_s")
+        self.stiction_nm = config.array("stiction_nm")
+        self.stiction_velocity = config.array("stiction_velocity_rad_s")
+        self.load_friction = config.array("load_friction_coefficient")
+        self.ripple_nm = config.array("ripple_nm")
+        self.ripple_cycles = config.array("ripple_cycles_per_rev")
+        self.ripple_phase = config.array("ripple_phase_rad")
         self.overspeed_rad_s = config.array("overspeed_factor") * config.array("velocity_limit_rad_s")
         # Brake: holds up to twice the drive's max torque; quick stop: velocity loop with a gain of
         # one rated output torque per rad/s, bounded by the max torque.
@@ -76,6 +88,8 @@ class DriveEmulator:
         self.counts_per_rad = self.scaling.counts_per_rad
         self.scaling_nm_per_permille = self.scaling.nm_per_permille
         self.max_torque_nm = self.scaling.max_torque_nm
+        self._stop_cycles = np.zeros(n, dtype=np.int64)
+        self._stop_limit = int(round(QUICK_STOP_TIMEOUT_S / config.period_s))
         self._last_controlword = np.zeros(n, dtype=np.uint16)
         self._last_mode = np.zeros(n, dtype=np.int8)
         for drive in self.drives:
@@ -138,13 +152,20 @@ class DriveEmulator:
         if self._stopping.any():
             ramp = np.clip(-self.quick_stop_gain_nms * qd, -self.max_torque_nm, self.max_torque_nm)
             torque = np.where(self._stopping, ramp, torque)
-            for j in np.flatnonzero(self._stopping & (np.abs(qd) < STANDSTILL_RAD_S)):
+            self._stop_cycles = np.where(self._stopping, self._stop_cycles + 1, 0)
+            # Standstill, or the ramp's time is up (a joint under load may creep below the
+            # threshold only slowly with a pure velocity loop): the brake takes over.
+            done = self._stopping & ((np.abs(qd) < STANDSTILL_RAD_S) | (self._stop_cycles > self._stop_limit))
+            for j in np.flatnonzero(done):
                 self.drives[j].quick_stop_completed()
                 self._drive_state_changed()
         self.motor_torque_nm = torque
 
         sign = np.tanh(qd / self.stribeck_velocity)
         friction = self.fv1 * qd + self.fv2 * sign * qd * qd + self.fc * sign + self.fo
+        breakaway = qd / self.stiction_velocity
+        friction += (self.stiction_nm * np.exp(-breakaway * breakaway) + self.load_friction * np.abs(torque)) * sign
+        friction += self.ripple_nm * np.sin(self.ripple_cycles * self.plant.q + self.ripple_phase)
         friction *= self._released  # a braked joint does not slide
         self.friction_torque_nm = friction
         self.plant.step(torque - friction)

@@ -10,19 +10,31 @@ The loop fills it in place (``w.record["q"] = q`` or, cheaper, through the cache
 no syscall, no Python object allocated besides small ints. If the ring is full (writer stalled)
 the record is dropped and counted (``w.dropped``), the loop never blocks.
 
-A separate writer *process* (spawned at construction; avoids the GIL contention a writer thread
-causes, realtime.md §4.3) wakes every ``flush_interval_s``, copies everything published since
-its last visit into one chunk and hands it to the OS with a single ``writev`` (no fsync).
+A separate writer *process* (``python -m hil.cyclelog``, started by the constructor in ~0.3 s;
+a process avoids the GIL contention a writer thread causes, realtime.md §4.3) wakes every
+``flush_interval_s``, copies everything published since its last visit into one chunk and hands
+it to the OS with a single ``writev`` (no fsync). Create the writer *before*
+``hil.rt.prepare_realtime(cpus=...)``: it inherits the CPU affinity of its parent (it resets an
+inherited SCHED_FIFO itself). The shm name is unlinked as soon as both sides have mapped it, so
+the segment cannot leak whatever kills the processes.
 
-Handover cost (``.venv/bin/python -m hil.bench_log``, 20 000 back-to-back pushes, 6 joints,
-505-byte record, this 2-vCPU VM; numbers vary ~±30 % run to run):
+Handover cost, measured with ``.venv/bin/python -m hil.bench_log 20000`` (back-to-back) and
+``.venv/bin/python -m hil.bench_log 5000 1000000`` (paced at 1 kHz on a DeadlineClock, as in the
+loop); 6 joints (505-byte record), this shared 2-vCPU VM, ns per push incl. ~45 ns timer cost,
+ranges over 2-4 runs:
 
-* shared-memory ring ``push()``        : mean ~0.35 µs, p50 ~0.3 µs, p99 ~0.6 µs per push
-* ``multiprocessing.Queue.put_nowait(record.tobytes())`` to a writer process:
-  mean ~6 µs, p50 ~3 µs, p99 ~30 µs per push (the queue's feeder thread pickles and
-  writes the pipe inside the loop process, competing for the GIL)
+===========================================  ===========  ==========  =============
+candidate                                    p50          p99         p99.9
+===========================================  ===========  ==========  =============
+shm ring ``push()``, back-to-back            210-380      615-875     0.9-4.4 µs
+``mp.Queue.put_nowait(rec.tobytes())``, b2b  720-1090     3.4-6.1 µs  8 µs-1.5 ms
+shm ring ``push()``, paced 1 kHz             1.7-3.2 µs   5.6-7.6 µs  10-110 µs
+``mp.Queue.put_nowait``, paced 1 kHz         11-17 µs     38-134 µs   0.22-1.8 ms
+===========================================  ===========  ==========  =============
 
-=> the ring is used. (Figures filled in from the run reported with the commit.)
+(paced pushes run with cold caches after the sleep; the queue's feeder *thread* pickles and
+writes the pipe inside the loop process and competes for the GIL.) => the ring is used.
+Max values (ms) in both are VM hiccups that also hit an empty loop (realtime.md §1.1).
 
 File format (``.cyclelog``, msgpack stream, append-only)
 --------------------------------------------------------
@@ -45,7 +57,9 @@ Loss on SIGKILL (no fsync; data handed to the OS survives a process kill, not a 
 * Loop and writer killed together (process group / cgroup / OOM kill): the records pushed
   since the writer's last completed flush are lost: at most ``flush_interval_s`` + drain
   latency (writer wake-up + one writev, < 1 ms typical; VM scheduling hiccups of a few ms)
-  -> **≈ 10-15 ms, i.e. ≲ 15 records at 1 kHz with the default 10 ms**. A write torn by the
+  -> **≈ 10-15 ms, i.e. ≲ 15 records at 1 kHz with the default 10 ms** (measured by
+  tests/test_cyclelog.py over 23 group kills, 8 of them with both CPUs loaded: 0-10.8 ms,
+  0-10 records). A write torn by the
   kill leaves a truncated last chunk, which :func:`read_cycle_log` detects and skips
   (``truncated=True``); its records belong to that same window.
 
@@ -203,8 +217,8 @@ class ShmRing:
             self.name = self.shm.name
             buf = self.shm.buf
         else:
-            # Attach by mapping /dev/shm directly: SharedMemory(name) would register the
-            # segment with this process's resource_tracker, which unlinks it at exit (bpo-39959).
+            # Attach by mapping /dev/shm directly: SharedMemory(name) would register the segment
+            # with this process's resource_tracker, which unlinks it at exit (CPython gh-82300).
             if name is None:
                 raise ValueError("name required to attach")
             self.name = name.lstrip("/")
@@ -415,7 +429,7 @@ class CycleLogWriter:
     def __init__(self, path: str | os.PathLike, n_joints: int, metadata: dict | None = None,
                  flush_interval_s: float = 0.01, capacity: int = DEFAULT_CAPACITY,
                  start_timeout_s: float = 30.0) -> None:
-        self.path = str(path)
+        self.path = os.path.abspath(path)
         self.n_joints = int(n_joints)
         self.dtype = record_dtype(self.n_joints)
         self.flush_interval_s = float(flush_interval_s)
@@ -429,16 +443,22 @@ class CycleLogWriter:
         self._ring = ShmRing(self.dtype, capacity)
         # Writer = plain subprocess (not multiprocessing spawn: no re-import of __main__, works
         # from any script). stdin is the wake/EOF pipe; close_fds so no other child holds it.
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.cyclelog", "--shm", self._ring.name, "--path", self.path,
-             "--itemsize", str(self.dtype.itemsize), "--capacity", str(self._ring.capacity),
-             "--flush", repr(self.flush_interval_s), "--parent", str(os.getpid())],
-            stdin=subprocess.PIPE, close_fds=True)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "hil.cyclelog", "--shm", self._ring.name,
+                 "--path", self.path, "--itemsize", str(self.dtype.itemsize),
+                 "--capacity", str(self._ring.capacity), "--flush", repr(self.flush_interval_s),
+                 "--parent", str(os.getpid())],
+                stdin=subprocess.PIPE, close_fds=True)
+        except BaseException:
+            self._ring.close(unlink=True)
+            raise
         t_end = time.monotonic() + start_timeout_s
         while self._ring.ctl(_STATE) < _ST_RUNNING:   # surface start-up errors here, not later
             if self._proc.poll() is not None:
                 self._ring.close(unlink=True)
-                raise RuntimeError(f"cycle-log writer failed to start (exit {self._proc.returncode})")
+                raise RuntimeError(
+                    f"cycle-log writer failed to start (exit {self._proc.returncode})")
             if time.monotonic() > t_end:
                 self._proc.kill()
                 self._ring.close(unlink=True)

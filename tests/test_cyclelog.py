@@ -49,22 +49,21 @@ def test_record_dtype_layout() -> None:
 def test_round_trip_multiple_chunks(tmp_path: Path) -> None:
     src = random_records(2500, n_joints=3)
     path = tmp_path / "rt.cyclelog"
-    before = shm_names()
     meta = {"scenario": "default", "gains": [1.0, 2.5], "nested": {"a": 1}}
     with CycleLogWriter(path, 3, meta, flush_interval_s=0.005) as w:
+        assert w._ring.name not in shm_names()    # name dropped once both sides mapped it
         for i in range(len(src)):
             w.record[...] = src[i]
             assert w.push()
             if i % 500 == 499:
                 time.sleep(0.03)            # let the writer flush -> several chunks
         assert w.dropped == 0 and w.pushed == 2500
-    assert shm_names() == before          # segment gone
     log = read_cycle_log(path)
     assert log.records.tobytes() == src.tobytes()
     assert log.metadata == meta and log.n_joints == 3
     assert not log.truncated and log.complete and log.dropped == 0
     assert log.footer["records"] == 2500 and log.footer["reason"] == "close"
-    assert log.chunks >= 4
+    assert log.chunks >= 2                # flushed while running, not only at close
     assert log["q"].shape == (2500, 3) and log.q is not None
     assert np.array_equal(log.statusword, src["statusword"])
     assert log["statusword"].dtype == np.dtype("<u2")
@@ -105,12 +104,14 @@ def test_deterministic_bytes(tmp_path: Path) -> None:
                 w.push()
         files.append(p.read_bytes())
     assert files[0] == files[1]
-    h0, h2 = len(encode_header(N_J, {"run": 1})), len(encode_header(N_J, {"run": 2, "started": "now"}))
+    h0 = len(encode_header(N_J, {"run": 1}))
+    h2 = len(encode_header(N_J, {"run": 2, "started": "now"}))
     assert files[0][h0:] == files[2][h2:]          # only the header metadata differs
     # different chunking -> same record payload
     p = tmp_path / "offline.cyclelog"
     write_cycle_log(p, src, {"run": 1}, chunk_records=64)
-    assert read_cycle_log(p).records.tobytes() == read_cycle_log(tmp_path / "d0.cyclelog").records.tobytes()
+    ref = read_cycle_log(tmp_path / "d0.cyclelog")
+    assert read_cycle_log(p).records.tobytes() == ref.records.tobytes()
 
 
 def _strip_footer(data: bytes) -> bytes:

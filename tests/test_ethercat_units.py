@@ -15,7 +15,7 @@ from drive_emulator.ethercat.coe import CoeServer
 from drive_emulator.ethercat.device import drive_description
 from drive_emulator.ethercat.esc import (AL_INVALID_MAILBOX_CONFIG, AL_INVALID_STATE_CHANGE,
                                          AL_SM_WATCHDOG, OP, PREOP, SAFEOP)
-from drive_emulator.ethercat.esi import description_from_esi, esi_xml, write_esi
+from drive_emulator.ethercat.esi import description_from_esi, write_esi
 from drive_emulator.ethercat.frame import Cmd
 from drive_emulator.ethercat.sii import build_sii, crc8, parse_sii
 from drive_emulator.ethercat.testing import LONG_STRING, LONG_STRING_INDEX, WRITABLE_STRING_INDEX, make_emulator

@@ -221,7 +221,10 @@ class EthercatLink:
         pysoem = _pysoem()
         if self.master is None:
             return "link not open"
-        self.master.read_state()
+        try:
+            self.master.read_state()
+        except Exception as error:  # the bus may be gone: say so instead of masking the first error
+            return f"AL states unreadable ({error!r})"
         parts = []
         for i, s in enumerate(self.master.slaves):
             code = s.al_status

@@ -56,8 +56,14 @@ class DriveScaling:
         return self.max_torque_permille * self.nm_per_permille
 
     def torque_to_permille(self, torque_nm: np.ndarray) -> np.ndarray:
-        """Joint torque → int16 per mille, rounded to nearest and clamped to ±0x6072 (what goes on the wire)."""
-        permille = np.rint(np.asarray(torque_nm) / self.nm_per_permille)
+        """Joint torque → int16 per mille, rounded to nearest and clamped to ±0x6072 (what goes on the wire).
+
+        A non-finite torque is refused: on the wire it would be an arbitrary int16.
+        """
+        torque_nm = np.asarray(torque_nm, dtype=float)
+        if not np.all(np.isfinite(torque_nm)):
+            raise ValueError(f"torque command is not finite: {torque_nm.tolist()} N·m")
+        permille = np.rint(torque_nm / self.nm_per_permille)
         limit = np.minimum(self.max_torque_permille, INT16_MAX)
         return np.clip(permille, -limit, limit).astype(np.int16)
 

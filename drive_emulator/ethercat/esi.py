@@ -119,3 +119,20 @@ def description_from_esi(xml_text: str) -> DeviceDescription:
         profile=int(device.findtext("Profile/ProfileNo", "402")),
         eeprom_bytes=int(device.findtext("Eeprom/ByteSize", "2048")),
         fmmus=tuple(f.text for f in device.findall("Fmmu")))
+
+
+if __name__ == "__main__":  # python -m drive_emulator.ethercat.esi OUT.xml [drives.toml]
+    import sys
+
+    from drive_emulator.ethercat.device import drive_description
+
+    if len(sys.argv) < 2:
+        sys.exit("usage: python -m drive_emulator.ethercat.esi OUT.xml [EMULATOR_CONFIG.toml]")
+    identity = {"vendor_id": 0x00000A1E, "product_code": 0x00402001, "revision": 1, "name": "hil CST drive"}
+    watchdog_s = 0.1
+    if len(sys.argv) > 2:
+        from drive_emulator.config import load_emulator_config
+
+        config = load_emulator_config(sys.argv[2])
+        identity, watchdog_s = config.identity, config.watchdog_timeout_s
+    print(write_esi(sys.argv[1], drive_description(identity, watchdog_s)))

@@ -55,7 +55,7 @@ class EthercatServer:
         self.chain = EscChain(emulator, clock=clock, watchdog_timeout_s=watchdog_timeout_s)
         self.sock = open_socket(ifname)
         self.stop_requested = False
-        self._buf = bytearray(2048)
+        self._buf = bytearray(9216)  # a jumbo frame is received whole (and then rejected as malformed)
 
     @property
     def stats(self):
@@ -72,6 +72,13 @@ class EthercatServer:
                 break
             except InterruptedError:
                 continue
+            except OSError as error:  # interface down or gone: count, back off, keep serving
+                self.chain.stats["recv_errors"] += 1
+                if self.chain.stats["recv_errors"] in (1, 10, 100, 1000):
+                    log.warning("receive on %s failed (%d times): %s", self.ifname,
+                                self.chain.stats["recv_errors"], error)
+                time.sleep(0.01)
+                break
             served += 1
             reply = self.chain.handle_frame(view[:n])
             if reply is not None:

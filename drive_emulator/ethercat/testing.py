@@ -78,11 +78,13 @@ def server_process_main(ifname: str, clock: str, stop_event, ready_event, stats_
 
 
 class VethBus:
-    """A veth pair + an emulator server process on its emulator end (root only)."""
+    """A veth pair + an emulator server process on its emulator end (root only). The SM watchdog
+    defaults to the emulator config's defaults: lockstep_watchdog_timeout_s (1 s) in lockstep,
+    watchdog_timeout_s (100 ms) in real time."""
 
     _serial = 0
 
-    def __init__(self, n_drives: int | None = None, clock: str = "lockstep", watchdog_timeout_s: float = 0.1,
+    def __init__(self, n_drives: int | None = None, clock: str = "lockstep", watchdog_timeout_s: float | None = None,
                  extra_objects: bool = True, netns: str | None = None, start_timeout_s: float = 30.0,
                  rt_priority: int | None = None):
         VethBus._serial += 1
@@ -90,6 +92,8 @@ class VethBus:
         self.master_if = f"hilm{tag}"[:15]
         self.emulator_if = f"hile{tag}"[:15]
         self.netns = netns
+        if watchdog_timeout_s is None:  # as the emulator config: 1 s in lockstep, 100 ms in real time
+            watchdog_timeout_s = 1.0 if clock == "lockstep" else 0.1
         self.n_drives, self.clock, self.watchdog_timeout_s = n_drives, clock, watchdog_timeout_s
         self.extra_objects = extra_objects
         self.rt_priority = rt_priority
