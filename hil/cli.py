@@ -47,8 +47,9 @@ def cmd_emulate(args) -> int:
             raise ConfigError("--transport ethercat needs --ifname IF (see hil veth up)")
         print(f"hil emulate: {emulator.n_drives} drives ({names}) as EtherCAT slaves on {args.ifname}, "
               f"clock {args.clock}, payload {config.payload.mass_kg} kg; Ctrl-C to stop", flush=True)
-        serve_ethercat(emulator, args.ifname, clock=args.clock,
-                       watchdog_timeout_s=config.watchdog_timeout_s, install_signal_handlers=True)
+        watchdog_s = config.lockstep_watchdog_timeout_s if args.clock == "lockstep" else config.watchdog_timeout_s
+        serve_ethercat(emulator, args.ifname, clock=args.clock, watchdog_timeout_s=watchdog_s,
+                       install_signal_handlers=True, rt_priority=args.rt_priority)
         emulator.close()
         return 0
     from drive_emulator.zmq_server import ZmqServer
@@ -91,7 +92,8 @@ def cmd_run(args) -> int:
     scenario = load_scenario(args.config)
     payload = args.payload if args.payload is not None else scenario.section("experiment").get("payloads_kg", [0.0])[0]
     result = run_experiment(scenario, args.controller, payload, model_source=args.model,
-                            log_path=args.log, progress=_progress(f"{args.controller} {payload:g} kg"))
+                            log_path=args.log, progress=_progress(f"{args.controller} {payload:g} kg"),
+                            transport=args.transport, ifname=args.ifname)
     if args.json:
         print(json.dumps({"controller": result.controller, "payload_kg": result.payload_kg,
                           "model": result.model, "log": str(result.log_path),
@@ -162,6 +164,29 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_veth(args) -> int:
+    from drive_emulator.ethercat.veth import VethError, create_veth, remove_veth
+
+    try:
+        return _veth(args, create_veth, remove_veth)
+    except VethError as error:
+        print(f"hil veth: error: {error}", file=sys.stderr)
+        return 2
+
+
+def _veth(args, create_veth, remove_veth) -> int:
+    if args.action == "up":
+        create_veth(args.master_if, args.emulator_if, netns=args.netns)
+        where = f" (in network namespace {args.netns})" if args.netns else ""
+        print(f"veth pair up: master side {args.master_if}, emulator side {args.emulator_if}{where}\n"
+              f"  hil emulate --transport ethercat --ifname {args.emulator_if}\n"
+              f"  hil run --transport ethercat --ifname {args.master_if}")
+    else:
+        remove_veth(args.master_if, args.emulator_if, netns=args.netns, delete_netns=args.netns is not None)
+        print(f"veth pair {args.master_if}/{args.emulator_if} removed")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
@@ -188,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="initial joint positions (default: the scenario's home pose)")
     emulate.add_argument("--transport", choices=("zmq", "ethercat"), default="zmq")
     emulate.add_argument("--ifname", help="network interface for --transport ethercat")
+    emulate.add_argument("--rt-priority", type=int, metavar="N",
+                         help="SCHED_FIFO priority for the EtherCAT server loop (root)")
     emulate.set_defaults(func=cmd_emulate)
 
     run = sub.add_parser(
@@ -203,6 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "identified when the model file exists (default)")
     run.add_argument("--log", type=Path, help="cycle log path (default logs/<controller>-<payload>-<time>.cyclelog)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
+    run.add_argument("--transport", choices=("zmq", "ethercat"),
+                     help="zmq: hil starts an emulator process (default); ethercat: pysoem master on "
+                          "--ifname, to real drives or to `hil emulate --transport ethercat`")
+    run.add_argument("--ifname", help="network interface of the EtherCAT bus")
     run.set_defaults(func=cmd_run)
 
     compare = sub.add_parser(
@@ -227,6 +258,16 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--json", action="store_true",
                        help='print {"base_parameters", "condition_number", "validation_nrmse", "friction_rel_error"}')
     ident.set_defaults(func=cmd_identify)
+
+    veth = sub.add_parser(
+        "veth", help="create or remove a veth pair for EtherCAT frames between master and emulator (root)",
+        description="A virtual Ethernet cable: pysoem opens one end, `hil emulate --transport ethercat` the "
+                    "other. Optionally the emulator's end sits in its own network namespace.")
+    veth.add_argument("action", choices=("up", "down"))
+    veth.add_argument("--master-if", default="hil-master", help="master end (default %(default)s)")
+    veth.add_argument("--emulator-if", default="hil-drives", help="emulator end (default %(default)s)")
+    veth.add_argument("--netns", help="put the emulator end in this network namespace")
+    veth.set_defaults(func=cmd_veth)
     return parser
 
 

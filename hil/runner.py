@@ -26,6 +26,7 @@ from controller.model import RigidBodyModel
 from controller.trajectory import Reference, build_reference
 from hil.config import ConfigError, Scenario
 from hil.cyclelog import CycleLogWriter
+from hil.cyclic import track
 from transport import cia402, pdo
 from transport.errors import DriveFault, LinkError
 from transport.scaling import DriveScaling
@@ -145,13 +146,31 @@ class DriveSession:
     before the link closes and the emulator stops.
     """
 
-    def __init__(self, scenario: Scenario, payload_kg: float, payload_com_m, initial_q):
+    def __init__(self, scenario: Scenario, payload_kg: float, payload_com_m, initial_q,
+                 transport: str | None = None, ifname: str | None = None):
         self.scenario = scenario
         self.n = len(scenario.joint_names)
-        self.emulator = EmulatorProcess(scenario.emulator_path, payload_kg, payload_com_m, initial_q,
-                                        clock=scenario.section("cycle").get("clock", "lockstep"))
-        self.link = ZmqLink(self.emulator.endpoint, float(scenario.section("transport").get("timeout_s", 2.0)))
         self.notes: list[str] = []
+        table = scenario.section("transport")
+        self.transport = transport or table.get("kind", "zmq")
+        self.emulator = None
+        if self.transport == "zmq":
+            self.emulator = EmulatorProcess(scenario.emulator_path, payload_kg, payload_com_m, initial_q,
+                                            clock=scenario.section("cycle").get("clock", "lockstep"))
+            self.link = ZmqLink(self.emulator.endpoint, float(table.get("timeout_s", 2.0)))
+        elif self.transport == "ethercat":
+            # A real bus (or emulated slaves someone started on a veth pair): hil starts nothing,
+            # and the payload is whatever is on the arm.
+            from transport.ethercat_link import EthercatLink
+
+            ifname = ifname or table.get("ifname")
+            if not ifname:
+                raise ConfigError("transport ethercat needs an interface: --ifname IF or [transport].ifname")
+            self.link = EthercatLink(ifname, self.n, drive_names=scenario.joint_names,
+                                     receive_timeout_us=int(table.get("receive_timeout_us", 10000)))
+            self.notes.append(f"EtherCAT on {ifname}: the payload is the one on the far side")
+        else:
+            raise ConfigError(f"transport = {self.transport!r}; expected zmq or ethercat")
 
     def __enter__(self) -> "DriveSession":
         try:
@@ -188,72 +207,16 @@ class DriveSession:
 
     def _close(self) -> None:
         self.link.close()
-        code = self.emulator.stop()
-        if code not in (0, None):
-            self.notes.append(f"emulator exited with {code}")
-
-
-def track(session: DriveSession, law, reference, writer: CycleLogWriter, progress=None) -> None:
-    """The cyclic loop: measure, compute, send, log — one reference sample per cycle.
-
-    Runs from the drives' first Operation-enabled cycle; fails with DriveFault if a drive leaves
-    Operation enabled. In lockstep the exchange holds both the write and the read; its duration is
-    logged as read_ns.
-    """
-    scaling, link, rx = session.scaling, session.link, session.rx
-    tx = session.tx
-    fields = writer.fields
-    period_s = session.scenario.period_s
-    steps = len(reference.t_s)
-    report_every = max(1, steps // 50)
-    applied = getattr(law, "set_applied_torque", None)
-    law.reset(scaling.counts_to_position(tx["position"]), scaling.counts_to_velocity(tx["velocity"]))
-    clock = time.perf_counter_ns
-    for k in range(steps):
-        t0 = clock()
-        q = scaling.counts_to_position(tx["position"])
-        qd = scaling.counts_to_velocity(tx["velocity"])
-        q_d, qd_d, qdd_d = reference.sample(k)
-        tau = law.step(q, qd, q_d, qd_d, qdd_d)
-        permille = scaling.torque_to_permille(tau)  # quantised and clamped at 0x6072, as sent
-        if applied is not None:
-            applied(scaling.permille_to_torque(permille))
-        rx["target_torque"] = permille
-        t1 = clock()
-        tx = link.exchange(rx)
-        t2 = clock()
-        fields["t_s"][...] = k * period_s
-        fields["cycle"][...] = k
-        fields["q"][:] = q
-        fields["qd"][:] = qd
-        fields["q_d"][:] = q_d
-        fields["qd_d"][:] = qd_d
-        fields["qdd_d"][:] = qdd_d
-        fields["tau_cmd"][:] = tau
-        fields["d_hat"][:] = law.d_hat
-        fields["controlword"][:] = rx["controlword"]
-        fields["target_torque"][:] = permille
-        fields["statusword"][:] = tx["statusword"]
-        fields["position_counts"][:] = tx["position"]
-        fields["velocity_counts"][:] = tx["velocity"]
-        fields["torque_actual"][:] = tx["torque_actual"]
-        fields["error_code"][:] = tx["error_code"]
-        fields["read_ns"][...] = t2 - t1
-        fields["compute_ns"][...] = t1 - t0
-        fields["write_ns"][...] = 0
-        fields["cycle_ns"][...] = t2 - t0
-        writer.push()
-        check_enabled(tx["statusword"], tx["error_code"])
-        if progress is not None and k % report_every == 0:
-            progress(k / steps)
-    session.tx = tx
-    if progress is not None:
-        progress(1.0)
+        if self.emulator is not None:
+            code = self.emulator.stop()
+            if code not in (0, None):
+                self.notes.append(f"emulator exited with {code}")
 
 
 def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model_source: str = "auto",
                    log_path: Path | None = None, reference: Reference | None = None,
-                   progress=None, payload_com_m=None) -> RunResult:
+                   progress=None, payload_com_m=None, transport: str | None = None,
+                   ifname: str | None = None) -> RunResult:
     started = time.monotonic()
     period_s = scenario.period_s
     experiment = scenario.section("experiment")
@@ -275,7 +238,7 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
                 "curve_start_index": reference.curve_start_index,
                 "curve_end_index": getattr(reference, "curve_end_index", -1),
                 "joints": scenario.joint_names}
-    session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"])
+    session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"], transport, ifname)
     with session:
         # The writer process starts before the drives are enabled: its start-up takes longer than
         # the emulator's 100 ms communication watchdog.
@@ -295,7 +258,7 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
 
 def _safe_stop(link, n: int) -> None:
     """On error or Ctrl-C: quick stop, then disable, so no drive is left enabled."""
-    if link.socket is None:
+    if getattr(link, "socket", None) is None and getattr(link, "master", None) is None:
         return
     rx = pdo.rx_image(n)
     rx["mode"] = cia402.MODE_CST
@@ -305,4 +268,4 @@ def _safe_stop(link, n: int) -> None:
             for _ in range(cycles):
                 link.exchange(rx)
     except (LinkError, DriveFault, OSError):
-        pass
+        pass  # the link is gone: the drives' own watchdog takes them down

@@ -150,3 +150,33 @@ def dealer():
     yield connect
     for socket in sockets:
         socket.close(linger=0)
+
+
+# -- CI policy: tests that need root are required there ---------------------------------------------
+def pytest_collection_modifyitems(config, items):
+    """With HIL_REQUIRE_ROOT_TESTS=1 (set by .ci/run), a root test can only pass or fail: running
+    without root is an error, and its skip marker is removed so a skip cannot hide it."""
+    import os
+
+    if os.environ.get("HIL_REQUIRE_ROOT_TESTS") != "1":
+        return
+    if os.geteuid() != 0:
+        raise pytest.UsageError("HIL_REQUIRE_ROOT_TESTS=1 but not root: the veth/raw-socket tests cannot run")
+    for item in items:
+        if item.get_closest_marker("root") is not None:
+            for marker in list(item.own_markers):
+                if marker.name in ("skip", "skipif"):
+                    item.own_markers.remove(marker)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A root test that skipped anyway (pytest.skip inside it) fails the run in CI."""
+    import os
+
+    outcome = yield
+    report = outcome.get_result()
+    if (os.environ.get("HIL_REQUIRE_ROOT_TESTS") == "1" and report.skipped
+            and item.get_closest_marker("root") is not None):
+        report.outcome = "failed"
+        report.longrepr = f"{item.nodeid}: a root test skipped in CI (HIL_REQUIRE_ROOT_TESTS=1)"

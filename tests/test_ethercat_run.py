@@ -1,0 +1,62 @@
+"""The controller runs unchanged on the EtherCAT master: the same law over unmodified pysoem to
+emulated ESCs on a veth pair gives the same tracking as over ZeroMQ. Needs root (CI runs it)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import pytest
+
+from hil.config import load_scenario
+from hil.runner import run_experiment
+
+pytestmark = [
+    pytest.mark.root,
+    pytest.mark.skipif(os.geteuid() != 0, reason="needs root for veth pairs and raw sockets"),
+]
+
+PAYLOAD_KG = 3.2  # heavy case: errors are dominated by the dynamics, not by the noise draw
+
+
+@pytest.fixture
+def veth_pair():
+    from drive_emulator.ethercat.veth import create_veth, remove_veth
+
+    tag = uuid.uuid4().hex[:5]
+    master, drives = f"hm{tag}", f"hd{tag}"
+    create_veth(master, drives)
+    try:
+        yield master, drives
+    finally:
+        remove_veth(master, drives)
+
+
+def short_scenario():
+    scenario = load_scenario()
+    scenario.raw["trajectory"].update(laps=1, period_s=3.0, ramp_s=0.5, settle_s=0.2)
+    return scenario
+
+
+def test_ppc_stdo_over_ethercat_matches_the_zeromq_path(veth_pair, tmp_path):
+    master_if, drives_if = veth_pair
+    emulator = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "emulate", "--transport", "ethercat", "--ifname", drives_if,
+         "--payload", str(PAYLOAD_KG), "--clock", "lockstep"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert emulator.stdout.readline().startswith("hil emulate:")
+        time.sleep(0.5)  # socket bound after the banner
+        over_ethercat = run_experiment(short_scenario(), "ppc_stdo", PAYLOAD_KG, model_source="urdf",
+                                       log_path=tmp_path / "ecat.cyclelog", transport="ethercat",
+                                       ifname=master_if)
+    finally:
+        emulator.send_signal(signal.SIGINT)
+        assert emulator.wait(10) == 0, emulator.stderr.read()[-2000:]
+    over_zmq = run_experiment(short_scenario(), "ppc_stdo", PAYLOAD_KG, model_source="urdf",
+                              log_path=tmp_path / "zmq.cyclelog")
+    assert over_ethercat.cycles == over_zmq.cycles > 4000
+    for joint, (a, b) in enumerate(zip(over_ethercat.rmse_deg, over_zmq.rmse_deg)):
+        assert abs(a - b) <= 0.10 * b, f"joint {joint + 1}: RMSE {a:.5f} deg over EtherCAT, {b:.5f} over ZeroMQ"
