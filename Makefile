@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 MODEL := configs/arm6/identified.json
 
-.PHONY: demo test identify clean
+.PHONY: demo test clean
 
 $(BIN)/hil: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -13,12 +13,9 @@ $(BIN)/hil: pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(BIN)/hil
 
-$(MODEL): $(BIN)/hil configs/arm6/arm6.urdf configs/arm6/drives.toml
+# The paper's order: identify the arm first (rewrites the shipped model file), then compare.
+demo: $(BIN)/hil
 	$(BIN)/hil identify --out $(MODEL)
-
-identify: $(MODEL)
-
-demo: $(MODEL)
 	$(BIN)/hil compare
 
 test: $(BIN)/hil
