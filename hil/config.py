@@ -48,8 +48,10 @@ class Scenario:
                               f"{sorted(self.section('controllers'))}")
         return gains
 
+    relative_to: Path | None = None  # where relative paths in the file are anchored
+
     def resolve(self, relative: str) -> Path:
-        return (self.path.parent / relative).resolve()
+        return ((self.relative_to or self.path.parent) / relative).resolve()
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:
@@ -61,6 +63,13 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         raise ConfigError(f"config not found: {path}") from None
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    if "base" in raw:  # a variant: the named scenario, with this file's tables laid over it
+        base_path = (path.parent / raw.pop("base")).resolve()
+        base = load_scenario(base_path)
+        raw = _merge(base.raw, raw)
+        path_for_relative = base_path
+    else:
+        path_for_relative = path
     unknown = set(raw) - SECTIONS
     if unknown:
         raise ConfigError(f"{path}: unknown sections {sorted(unknown)}; known: {sorted(SECTIONS)}")
@@ -68,14 +77,23 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     for key in ("urdf", "emulator"):
         if key not in robot:
             raise ConfigError(f"{path}: [robot] needs '{key}'")
-    urdf_path = _resolve_file(path, robot["urdf"], "robot.urdf")
-    emulator_path = _resolve_file(path, robot["emulator"], "robot.emulator")
+    urdf_path = _resolve_file(path_for_relative, robot["urdf"], "robot.urdf")
+    emulator_path = _resolve_file(path_for_relative, robot["emulator"], "robot.emulator")
     joints = robot.get("joints") or [j.name for j in movable_joints(urdf_path)]
     period = raw.get("cycle", {}).get("period_s", 0.001)
     if not isinstance(period, (int, float)) or not 1e-5 <= period <= 0.1:
         raise ConfigError(f"{path}: cycle.period_s = {period!r} is outside [1e-05, 0.1] s")
-    return Scenario(path=path.resolve(), raw=raw, urdf_path=urdf_path, emulator_path=emulator_path,
-                    joint_names=list(joints))
+    scenario = Scenario(path=path.resolve(), raw=raw, urdf_path=urdf_path, emulator_path=emulator_path,
+                        joint_names=list(joints))
+    scenario.relative_to = path_for_relative.resolve().parent
+    return scenario
+
+
+def _merge(base: dict, over: dict) -> dict:
+    merged = dict(base)
+    for key, value in over.items():
+        merged[key] = _merge(base[key], value) if isinstance(value, dict) and isinstance(base.get(key), dict) else value
+    return merged
 
 
 def _resolve_file(config_path: Path, value: str, key: str) -> Path:

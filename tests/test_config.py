@@ -1,0 +1,29 @@
+"""Scenario files: the shipped default, variants laid over it, and clear errors."""
+
+import pytest
+
+from hil.config import ConfigError, DEFAULT_CONFIG, load_scenario
+
+
+def test_variant_overrides_only_its_tables():
+    base = load_scenario()
+    variant = load_scenario(DEFAULT_CONFIG.parent / "damped_baselines.toml")
+    assert variant.controller_gains("idc_ndo")["kd"][0] == 83.0
+    assert variant.controller_gains("idc_ndo")["kp"] == base.controller_gains("idc_ndo")["kp"]
+    assert variant.controller_gains("ppc_stdo") == base.controller_gains("ppc_stdo")
+    assert variant.emulator_path == base.emulator_path
+    assert variant.resolve("arm6/identified.json") == base.resolve("arm6/identified.json")
+
+
+def test_unknown_section_is_named(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'base = "{DEFAULT_CONFIG}"\n[controlers.idc]\nkp = 1.0\n')
+    with pytest.raises(ConfigError, match="controlers"):
+        load_scenario(path)
+
+
+def test_missing_urdf_is_named(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text('[robot]\nurdf = "nowhere.urdf"\nemulator = "nowhere.toml"\n')
+    with pytest.raises(ConfigError, match="robot.urdf = 'nowhere.urdf'"):
+        load_scenario(path)
