@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from drive_emulator.plant import Payload
+from hil.config import ConfigError, read_toml, resolve_file
 from hil.urdf import movable_joints
 
 # key: (default, lower bound, upper bound); None means required. Bounds are inclusive.
@@ -38,10 +38,6 @@ TOP_KEYS = {
     "gravity_mps2", "payload",
     "noise", "drive", "identity", "flange_link",
 }
-
-
-class ConfigError(ValueError):
-    pass
 
 
 @dataclass
@@ -125,27 +121,13 @@ def _number(table: dict, key: str, where: str, default, low, high):
 def load_emulator_config(path: str | Path, payload_mass_kg: float | None = None,
                          payload_com_m=None) -> EmulatorConfig:
     path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            raw = tomllib.load(handle)
-    except FileNotFoundError:
-        raise ConfigError(f"emulator config not found: {path}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    raw = read_toml(path)
     unknown = set(raw) - TOP_KEYS
     if unknown:
         raise ConfigError(f"{path}: unknown keys {sorted(unknown)}; known: {sorted(TOP_KEYS)}")
     if "urdf" not in raw:
         raise ConfigError(f"{path}: missing required key 'urdf'")
-    urdf_path = (path.parent / raw["urdf"]).resolve()
-    if not urdf_path.exists():
-        # Allow URDFs shipped with pybullet_data: "pybullet_data:franka_panda/panda.urdf".
-        if str(raw["urdf"]).startswith("pybullet_data:"):
-            import pybullet_data
-
-            urdf_path = Path(pybullet_data.getDataPath()) / str(raw["urdf"]).split(":", 1)[1]
-        if not urdf_path.exists():
-            raise ConfigError(f"{path}: urdf = {raw['urdf']!r}: file {urdf_path} does not exist")
+    urdf_path = resolve_file(path, raw["urdf"], "urdf")
     limits = {j.name: j for j in movable_joints(urdf_path)}
 
     tables = raw.get("drive", [])

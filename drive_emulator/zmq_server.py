@@ -16,7 +16,6 @@ lockstep_watchdog_timeout_s (1 s), long enough that a busy 2-core CI machine doe
 from __future__ import annotations
 
 import logging
-import signal
 import time
 
 import numpy as np
@@ -197,10 +196,9 @@ class ZmqServer:
         self.stop_requested = True
 
     def install_signal_handlers(self) -> None:
-        def handler(signum, frame):
-            self.stop()
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
+        from hil.rt import stop_on_signals
+
+        stop_on_signals(self.stop)
 
     def close(self) -> None:
         self.socket.close(linger=0)

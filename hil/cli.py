@@ -6,22 +6,16 @@ import argparse
 import json
 import logging
 import sys
-import tomllib
 from pathlib import Path
 
-from hil.config import DEFAULT_CONFIG, ConfigError, load_scenario
+from hil.config import DEFAULT_CONFIG, ConfigError, load_scenario, read_toml
 from transport.errors import DriveFault, LinkError, SdoAbort
 
 
 def _emulator_config_path(config: str | None) -> tuple[Path, list[float] | None]:
     """CONFIG may be a scenario (naming its emulator file) or an emulator file itself."""
     path = Path(config) if config else DEFAULT_CONFIG
-    try:
-        with open(path, "rb") as handle:
-            raw = tomllib.load(handle)
-    except (FileNotFoundError, tomllib.TOMLDecodeError) as error:
-        raise ConfigError(f"{path}: {error}") from None
-    if "drive" in raw:
+    if "drive" in read_toml(path):
         return path, None
     scenario = load_scenario(path)
     return scenario.emulator_path, scenario.section("trajectory").get("home_q_rad")

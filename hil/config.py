@@ -54,15 +54,20 @@ class Scenario:
         return ((self.relative_to or self.path.parent) / relative).resolve()
 
 
-def load_scenario(path: str | Path | None = None) -> Scenario:
-    path = Path(path) if path is not None else DEFAULT_CONFIG
+def read_toml(path: str | Path) -> dict:
+    """A TOML file as a dict; a missing or malformed file is a ConfigError naming it."""
     try:
         with open(path, "rb") as handle:
-            raw = tomllib.load(handle)
+            return tomllib.load(handle)
     except FileNotFoundError:
         raise ConfigError(f"config not found: {path}") from None
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from None
+
+
+def load_scenario(path: str | Path | None = None) -> Scenario:
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    raw = read_toml(path)
     if "base" in raw:  # a variant: the named scenario, with this file's tables laid over it
         base_path = (path.parent / raw.pop("base")).resolve()
         base = load_scenario(base_path)
@@ -77,8 +82,8 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
     for key in ("urdf", "emulator"):
         if key not in robot:
             raise ConfigError(f"{path}: [robot] needs '{key}'")
-    urdf_path = _resolve_file(path_for_relative, robot["urdf"], "robot.urdf")
-    emulator_path = _resolve_file(path_for_relative, robot["emulator"], "robot.emulator")
+    urdf_path = resolve_file(path_for_relative, robot["urdf"], "robot.urdf")
+    emulator_path = resolve_file(path_for_relative, robot["emulator"], "robot.emulator")
     joints = robot.get("joints") or [j.name for j in movable_joints(urdf_path)]
     period = raw.get("cycle", {}).get("period_s", 0.001)
     if not isinstance(period, (int, float)) or not 1e-5 <= period <= 0.1:
@@ -96,7 +101,8 @@ def _merge(base: dict, over: dict) -> dict:
     return merged
 
 
-def _resolve_file(config_path: Path, value: str, key: str) -> Path:
+def resolve_file(config_path: Path, value: str, key: str) -> Path:
+    """A file named in a config, relative to it, or "pybullet_data:franka_panda/panda.urdf"."""
     if str(value).startswith("pybullet_data:"):
         import pybullet_data
 

@@ -189,3 +189,13 @@ def format_settings(settings: list[RtSetting]) -> str:
     w = max((len(s.name) for s in settings), default=0)
     return "\n".join(f"  {s.name:<{w}}  {'ON ' if s.applied else 'off'}  {s.detail}"
                      for s in settings)
+
+
+def stop_on_signals(stop) -> None:
+    """Call stop() on SIGINT and SIGTERM, so a serving loop can finish its cycle and exit cleanly."""
+    import signal
+
+    def handler(signum, frame):
+        stop()
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)

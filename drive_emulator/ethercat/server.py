@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import select
-import signal
 import socket
 import time
 
@@ -125,10 +124,9 @@ class EthercatServer:
         self.stop_requested = True
 
     def install_signal_handlers(self) -> None:
-        def handler(signum, frame):
-            self.stop()
-        signal.signal(signal.SIGINT, handler)
-        signal.signal(signal.SIGTERM, handler)
+        from hil.rt import stop_on_signals
+
+        stop_on_signals(self.stop)
 
     def close(self) -> None:
         self.sock.close()
