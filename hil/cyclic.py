@@ -1,70 +1,456 @@
 """The cyclic executive: one reference sample per cycle — measure, compute, send, log.
 
-Pure loop over a DriveSession-like object (attributes scaling, link, rx, tx, scenario); it does not
-know which link it drives.
+Pure loop over a DriveSession-like object (attributes scaling, link, rx, tx, scenario, and
+optionally clock); it does not know which link it drives.
+
+Two clocks (``session.clock`` or the ``clock`` argument; default the scenario's ``[cycle].clock``):
+
+* ``lockstep`` — the loop runs as fast as the link answers: each exchange advances the plant one
+  period (deterministic; CI and ``hil compare``). Timing fields are filled (they profile the
+  loop), lateness, overrun and skipped are 0.
+* ``realtime`` — the loop runs on a :class:`hil.clock.DeadlineClock`: deadline k+1 = deadline k +
+  period, a sleep until ``spin_us`` before the deadline, then a spin. Missed ticks are skipped and
+  counted, never caught up in a burst; the reference advances with the deadline grid (a skipped
+  tick skips its reference sample: the plant runs on in real time), so ``cycle`` in the log is the
+  grid tick index. Before the loop :func:`hil.rt.prepare_realtime` runs (gc.collect + freeze +
+  disable, always; SCHED_FIFO, affinity, mlockall, /dev/cpu_dma_latency per
+  :class:`RealtimeOptions`), each setting reported as applied or not and why; while it runs
+  (mlockall takes ~0.25 s here, more than the drives' 100 ms watchdog) a helper thread keeps the
+  last outputs going out every period. Everything is undone after the loop.
+
+One cycle, the same order in both clocks (so lockstep results do not depend on the clock code):
+
+    wake (realtime: at the deadline)                       lateness_ns = wake − deadline
+    read:    inputs of the last exchange → SI, reference   read_ns
+    compute: law.step, quantise to per mille (0x6072)      compute_ns
+    write:   link.exchange(outputs)                        write_ns   (the round trip: it sends the
+             outputs and brings back the inputs the next cycle reads)
+    log:     ~20 field copies into the record              cycle_ns = end of log copies − wake
+    overrun = lateness_ns + cycle_ns > period (the work ended after the next deadline)
+    skipped = grid ticks skipped before this cycle's deadline (by the previous cycle's lateness)
+
+Counters: :class:`LoopStats` (returned). Live status and warnings go to the ``progress`` object if
+it has ``status(text)`` / ``note(text)`` / ``warn(text)`` methods (see :class:`StatusLine`), else to
+the ``hil.cyclic`` logger; overrun warnings are rate-limited to one a second.
 """
 
 from __future__ import annotations
 
+import ctypes
+import logging
+import math
+import os
+import sys
+import threading
 import time
+from dataclasses import dataclass, field
+
+import numpy as np
 
 from controller.cia402_master import check_enabled
+from hil.clock import DeadlineClock
 from hil.cyclelog import CycleLogWriter
 
+log = logging.getLogger("hil.cyclic")
 
-def track(session, law, reference, writer: CycleLogWriter, progress=None) -> None:
+CLOCKS = ("lockstep", "realtime")
+STATUS_INTERVAL_S = 0.5
+WARN_INTERVAL_S = 1.0
+
+
+@dataclass
+class RealtimeOptions:
+    """Real-time set-up of the loop; read from the scenario's ``[cycle]`` table.
+
+    ``[cycle]`` keys (all optional): ``spin_us`` (spin tail before each deadline, 0 = sleep only;
+    default 100), ``rt_priority`` (SCHED_FIFO priority, 1-99; default none), ``cpus`` (CPU
+    affinity list; default none), ``lock_memory`` (mlockall; default true), ``dma_latency`` (hold
+    /dev/cpu_dma_latency at 0; default true). Settings needing privileges are tried and reported
+    (applied or not, and why); none is an error.
+    """
+
+    spin_us: float = 100.0
+    priority: int | None = None
+    cpus: list[int] | None = None
+    lock_memory: bool = True
+    dma_latency: bool = True
+    timer_slack_ns: int | None = 1
+
+    @classmethod
+    def from_table(cls, table: dict) -> "RealtimeOptions":
+        opts = cls()
+        if "spin_us" in table:
+            v = table["spin_us"]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e6:
+                raise ValueError(f"cycle.spin_us = {v!r} must be a number of µs in [0, 1e6]")
+            opts.spin_us = float(v)
+        if table.get("rt_priority") is not None:
+            v = table["rt_priority"]
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 99:
+                raise ValueError(f"cycle.rt_priority = {v!r} must be an integer in [1, 99]")
+            opts.priority = v
+        if table.get("cpus") is not None:
+            v = table["cpus"]
+            if (not isinstance(v, list) or not v
+                    or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in v)):
+                raise ValueError(f"cycle.cpus = {v!r} must be a non-empty list of CPU numbers")
+            opts.cpus = list(v)
+        for key, attr in (("lock_memory", "lock_memory"), ("dma_latency", "dma_latency")):
+            if key in table:
+                if not isinstance(table[key], bool):
+                    raise ValueError(f"cycle.{key} = {table[key]!r} must be true or false")
+                setattr(opts, attr, table[key])
+        return opts
+
+
+@dataclass
+class LoopStats:
+    """What one run of :func:`track` counted (totals; per-cycle values are in the log)."""
+
+    clock: str
+    cycles: int = 0                 # cycles run (records pushed)
+    ticks: int = 0                  # grid ticks covered (cycles + skipped)
+    overruns: int = 0
+    skipped: int = 0
+    max_lateness_ns: int = 0
+    max_cycle_ns: int = 0
+    warnings: int = 0               # overrun warnings shown
+    warnings_suppressed: int = 0    # overruns not warned about (rate limit)
+    wall_s: float = 0.0
+    settings: list = field(default_factory=list)   # hil.rt.RtSetting, realtime only
+
+    @property
+    def overrun_fraction(self) -> float:
+        return self.overruns / self.cycles if self.cycles else 0.0
+
+
+class StatusLine:
+    """A progress bar / live one-line status on a terminal stream (stderr).
+
+    Callable with a fraction (the bar, as the CLI's progress), plus ``status(text)`` (replaces the
+    line), ``note(text)`` and ``warn(text)`` (each on a line of its own above the live line).
+    """
+
+    def __init__(self, label: str, stream=None) -> None:
+        self.label = label
+        self.stream = stream if stream is not None else sys.stderr
+        self._fraction = 0.0
+        self._text = ""
+
+    def _draw(self, end: str = "") -> None:
+        bar = "#" * int(self._fraction * 20)
+        line = f"\r{self.label:<20} [{bar:<20}] {self._fraction * 100:5.1f}% {self._text}"
+        print(f"{line:<110}", end=end, file=self.stream, flush=True)
+
+    def __call__(self, fraction: float) -> None:
+        self._fraction = fraction
+        self._draw("\n" if fraction >= 1.0 else "")
+
+    def status(self, text: str) -> None:
+        self._text = text
+        self._draw()
+
+    def _line(self, text: str) -> None:
+        print(f"\r{text:<110}", file=self.stream, flush=True)
+        if self._fraction > 0 or self._text:
+            self._draw()
+
+    def note(self, text: str) -> None:
+        self._line(text)
+
+    def warn(self, text: str) -> None:
+        self._line(f"warning: {text}")
+
+
+class _LogConsole:
+    def status(self, text: str) -> None:
+        log.debug("%s", text)
+
+    def note(self, text: str) -> None:
+        log.info("%s", text)
+
+    def warn(self, text: str) -> None:
+        log.warning("%s", text)
+
+
+def _console(progress):
+    if progress is not None and all(hasattr(progress, m) for m in ("status", "note", "warn")):
+        return progress
+    return _LogConsole()
+
+
+def session_clock(session, clock: str | None = None) -> str:
+    """The clock a session runs on: the argument, else ``session.clock``, else the scenario's."""
+    mode = clock or getattr(session, "clock", None)
+    if mode is None:
+        mode = session.scenario.section("cycle").get("clock", "lockstep")
+    if mode not in CLOCKS:
+        raise ValueError(f"clock = {mode!r}; expected one of {CLOCKS}")
+    return mode
+
+
+# ------------------------------------------------------------------------------- RT set-up
+class _KeepAlive:
+    """Sends the last outputs every period from a helper thread while the loop thread is busy
+    (mlockall, gc.collect): the drives' watchdog (100 ms in real time) must not trip. The link
+    is used by one thread at a time (handed over by start/join)."""
+
+    def __init__(self, session, period_s: float) -> None:
+        self.session = session
+        self.period_s = period_s
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="hil-keepalive", daemon=True)
+
+    def _run(self) -> None:
+        link, rx = self.session.link, self.session.rx
+        try:
+            while not self._stop.wait(self.period_s):
+                self.session.tx = link.exchange(rx)
+        except BaseException as error:  # noqa: BLE001 - re-raised in the loop thread
+            self.error = error
+
+    def __enter__(self) -> "_KeepAlive":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        if self.error is not None and exc[0] is None:
+            raise self.error
+
+
+def _prepare(session, opts: RealtimeOptions, period_s: float):
+    """Apply the RT settings (keep-alive running); returns (settings, undo)."""
+    from hil.rt import prepare_realtime
+
+    try:
+        old_affinity = os.sched_getaffinity(0)
+        old_policy = os.sched_getscheduler(0)
+        old_param = os.sched_getparam(0)
+    except (AttributeError, OSError):
+        old_affinity = old_policy = old_param = None
+    with _KeepAlive(session, period_s):
+        settings = prepare_realtime(priority=opts.priority, cpus=opts.cpus,
+                                    lock_memory=opts.lock_memory, dma_latency=opts.dma_latency,
+                                    timer_slack_ns=opts.timer_slack_ns)
+    applied = {s.name: s.applied for s in settings}
+
+    def undo() -> None:
+        from hil.rt import restore
+
+        restore()   # releases the DMA-latency request, unfreezes and re-enables the GC
+        try:
+            if applied.get("sched_fifo") and old_policy is not None:
+                os.sched_setscheduler(0, old_policy, old_param)
+            if applied.get("affinity") and old_affinity is not None:
+                os.sched_setaffinity(0, old_affinity)
+        except OSError:
+            pass
+        if applied.get("mlockall"):
+            try:
+                ctypes.CDLL(None, use_errno=True).munlockall()
+            except (OSError, AttributeError):
+                pass
+
+    return settings, undo
+
+
+def format_rt_settings(settings) -> str:
+    from hil.rt import format_settings
+
+    return "real-time set-up:\n" + format_settings(settings)
+
+
+# ------------------------------------------------------------------------------- the loop
+def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
+          clock: str | None = None, cycles: int | None = None,
+          options: RealtimeOptions | None = None) -> LoopStats:
     """The cyclic loop: measure, compute, send, log — one reference sample per cycle.
 
     Runs from the drives' first Operation-enabled cycle; fails with DriveFault if a drive leaves
-    Operation enabled. In lockstep the exchange holds both the write and the read; its duration is
-    logged as read_ns.
+    Operation enabled. ``cycles``: grid ticks to run (default: the reference's length; beyond its
+    end the reference holds its last sample). ``options``: real-time set-up (default from the
+    scenario's ``[cycle]`` table). See the module docstring for the timing fields.
     """
+    mode = session_clock(session, clock)
     scaling, link, rx = session.scaling, session.link, session.rx
-    tx = session.tx
-    fields = writer.fields
-    period_s = session.scenario.period_s
-    steps = len(reference.t_s)
+    period_s = float(session.scenario.period_s)
+    period_ns = int(round(period_s * 1e9))
+    steps = int(cycles) if cycles is not None else len(reference.t_s)
     report_every = max(1, steps // 50)
     applied = getattr(law, "set_applied_torque", None)
-    law.reset(scaling.counts_to_position(tx["position"]), scaling.counts_to_velocity(tx["velocity"]))
-    clock = time.perf_counter_ns
-    for k in range(steps):
-        t0 = clock()
-        q = scaling.counts_to_position(tx["position"])
-        qd = scaling.counts_to_velocity(tx["velocity"])
-        q_d, qd_d, qdd_d = reference.sample(k)
-        tau = law.step(q, qd, q_d, qd_d, qdd_d)
-        permille = scaling.torque_to_permille(tau)  # quantised and clamped at 0x6072, as sent
-        if applied is not None:
-            applied(scaling.permille_to_torque(permille))
-        rx["target_torque"] = permille
-        t1 = clock()
-        tx = link.exchange(rx)
-        t2 = clock()
-        fields["t_s"][...] = k * period_s
-        fields["cycle"][...] = k
-        fields["q"][:] = q
-        fields["qd"][:] = qd
-        fields["q_d"][:] = q_d
-        fields["qd_d"][:] = qd_d
-        fields["qdd_d"][:] = qdd_d
-        fields["tau_cmd"][:] = tau
-        fields["d_hat"][:] = law.d_hat
-        fields["controlword"][:] = rx["controlword"]
-        fields["target_torque"][:] = permille
-        fields["statusword"][:] = tx["statusword"]
-        fields["position_counts"][:] = tx["position"]
-        fields["velocity_counts"][:] = tx["velocity"]
-        fields["torque_actual"][:] = tx["torque_actual"]
-        fields["error_code"][:] = tx["error_code"]
-        fields["read_ns"][...] = t2 - t1
-        fields["compute_ns"][...] = t1 - t0
-        fields["write_ns"][...] = 0
-        fields["cycle_ns"][...] = t2 - t0
-        writer.push()
-        check_enabled(tx["statusword"], tx["error_code"])
-        if progress is not None and k % report_every == 0:
-            progress(k / steps)
-    session.tx = tx
+    stats = LoopStats(clock=mode)
+    console = _console(progress)
+
+    # Per-cycle conversions precomputed (same arithmetic as DriveScaling, so the same numbers).
+    counts_per_rad = np.array(scaling.counts_per_rad, dtype=np.float64)
+    nm_per_permille = np.array(scaling.nm_per_permille, dtype=np.float64)
+    limit = np.minimum(scaling.max_torque_permille, 32767).astype(np.float64)
+    neg_limit = -limit
+    divide, multiply, rint = np.divide, np.multiply, np.rint
+    minimum, maximum = np.minimum, np.maximum
+    isfinite = math.isfinite
+    sample = reference.sample
+    last = len(reference.t_s) - 1
+
+    # Cached views of the log record (no dict lookups in the loop).
+    f = writer.fields
+    (f_t, f_cycle, f_q, f_qd, f_qr, f_qdr, f_qddr, f_tau, f_dhat, f_cw, f_tt, f_sw, f_pos, f_vel,
+     f_tq, f_err, f_late, f_read, f_comp, f_write, f_cyc, f_over, f_skip) = (
+        f[k] for k in ("t_s", "cycle", "q", "qd", "q_d", "qd_d", "qdd_d", "tau_cmd", "d_hat",
+                       "controlword", "target_torque", "statusword", "position_counts",
+                       "velocity_counts", "torque_actual", "error_code", "lateness_ns", "read_ns",
+                       "compute_ns", "write_ns", "cycle_ns", "overrun", "skipped"))
+    push = writer.push
+
+    undo = None
+    realtime = mode == "realtime"
+    if realtime:
+        opts = options if options is not None else RealtimeOptions.from_table(
+            session.scenario.section("cycle"))
+        stats.settings, undo = _prepare(session, opts, period_s)
+        console.note(format_rt_settings(stats.settings)
+                     + f"\n  spin tail        {opts.spin_us:g} µs before each deadline")
+        clk = DeadlineClock(period_ns, spin_ns=int(opts.spin_us * 1000))
+        wait = clk.wait
+    tx = session.tx
+    status_ok = b""   # statuswords last checked to be Operation enabled
+    law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
+    now = time.monotonic_ns
+    started = now()
+    overruns = skipped_total = 0
+    max_late = max_cyc = win_late = win_cyc = 0
+    next_status = next_warn = 0
+    suppressed = 0
+    k = 0          # grid tick = reference index
+    n = 0          # cycles run
+    try:
+        if realtime:
+            clk.start()
+        while k < steps:
+            if realtime:
+                info = wait()
+                t0 = info.woke_ns
+                late = info.lateness_ns
+                skipped = info.skipped
+                if skipped:
+                    skipped_total += skipped
+                    k += skipped
+                    if k >= steps:
+                        break
+            else:
+                t0 = now()
+                late = skipped = 0
+            # read
+            q = divide(tx["position"], counts_per_rad)
+            qd = divide(tx["velocity"], counts_per_rad)
+            q_d, qd_d, qdd_d = sample(k if k < last else last)
+            t1 = now()
+            # compute
+            tau = law.step(q, qd, q_d, qd_d, qdd_d)
+            if isfinite(tau.sum()):
+                x = divide(tau, nm_per_permille)   # = DriveScaling.torque_to_permille
+                rint(x, out=x)
+                minimum(x, limit, out=x)
+                maximum(x, neg_limit, out=x)
+                permille = x.astype(np.int16)
+            else:
+                permille = scaling.torque_to_permille(tau)   # raises, naming the torque
+            if applied is not None:
+                applied(multiply(permille, nm_per_permille))  # the torque the drive is sent
+            rx["target_torque"] = permille
+            t2 = now()
+            # write (and bring back the next inputs)
+            tx_new = link.exchange(rx)
+            t3 = now()
+            # log
+            f_t[...] = k * period_s
+            f_cycle[...] = k
+            f_q[:] = q
+            f_qd[:] = qd
+            f_qr[:] = q_d
+            f_qdr[:] = qd_d
+            f_qddr[:] = qdd_d
+            f_tau[:] = tau
+            f_dhat[:] = law.d_hat
+            f_cw[:] = rx["controlword"]
+            f_tt[:] = permille
+            sw = tx_new["statusword"]
+            f_sw[:] = sw
+            f_pos[:] = tx_new["position"]
+            f_vel[:] = tx_new["velocity"]
+            f_tq[:] = tx_new["torque_actual"]
+            f_err[:] = tx_new["error_code"]
+            f_read[...] = t1 - t0
+            f_comp[...] = t2 - t1
+            f_write[...] = t3 - t2
+            f_late[...] = late
+            f_skip[...] = skipped
+            t4 = now()
+            cyc = t4 - t0
+            f_cyc[...] = cyc
+            over = late + cyc > period_ns
+            f_over[...] = over
+            push()
+            tx = tx_new
+            swb = sw.tobytes()
+            if swb != status_ok:
+                check_enabled(sw, tx["error_code"])
+                status_ok = swb
+            n += 1
+            k += 1
+            if realtime:
+                if late > win_late:
+                    win_late = late
+                if cyc > win_cyc:
+                    win_cyc = cyc
+                if over:
+                    overruns += 1
+                    if t4 >= next_warn:
+                        extra = f" (+{suppressed} not shown)" if suppressed else ""
+                        console.warn(
+                            f"overrun at cycle {k - 1}: {cyc / 1e3:.0f} µs of work after a "
+                            f"{late / 1e3:.0f} µs late wake (read {(t1 - t0) / 1e3:.0f}, compute "
+                            f"{(t2 - t1) / 1e3:.0f}, write {(t3 - t2) / 1e3:.0f} µs); {overruns} "
+                            f"overruns, {skipped_total} ticks skipped so far{extra}")
+                        stats.warnings += 1
+                        stats.warnings_suppressed += suppressed
+                        suppressed = 0
+                        next_warn = t4 + int(WARN_INTERVAL_S * 1e9)
+                    else:
+                        suppressed += 1
+                if t4 >= next_status:
+                    if win_late > max_late:
+                        max_late = win_late
+                    if win_cyc > max_cyc:
+                        max_cyc = win_cyc
+                    console.status(
+                        f"{k * period_s:6.1f}/{steps * period_s:.1f} s  late max {win_late / 1e3:5.0f} µs"
+                        f"  cycle max {win_cyc / 1e3:5.0f} µs  overruns {overruns}"
+                        f" ({100.0 * overruns / n:.3f} %)  skipped {skipped_total}")
+                    win_late = win_cyc = 0
+                    next_status = t4 + int(STATUS_INTERVAL_S * 1e9)
+            if progress is not None and k % report_every == 0:
+                progress(min(k / steps, 1.0))
+    finally:
+        stats.wall_s = (now() - started) / 1e9
+        session.tx = tx
+        if undo is not None:
+            undo()
+    stats.cycles = n
+    stats.ticks = k
+    stats.overruns = overruns
+    stats.skipped = skipped_total
+    stats.max_lateness_ns = int(max(max_late, win_late))
+    stats.max_cycle_ns = int(max(max_cyc, win_cyc))
+    stats.warnings_suppressed += suppressed
+    if realtime:
+        console.note(f"real time: {n} cycles in {stats.wall_s:.1f} s, overruns {overruns} "
+                     f"({100.0 * stats.overrun_fraction:.3f} %), skipped ticks {skipped_total}, "
+                     f"max lateness {stats.max_lateness_ns / 1e3:.0f} µs, max cycle "
+                     f"{stats.max_cycle_ns / 1e3:.0f} µs")
     if progress is not None:
         progress(1.0)
+    return stats

@@ -147,8 +147,9 @@ class DriveSession:
     """
 
     def __init__(self, scenario: Scenario, payload_kg: float, payload_com_m, initial_q,
-                 transport: str | None = None, ifname: str | None = None):
+                 transport: str | None = None, ifname: str | None = None, clock: str | None = None):
         self.scenario = scenario
+        self.clock = clock or scenario.section("cycle").get("clock", "lockstep")
         self.n = len(scenario.joint_names)
         self.notes: list[str] = []
         table = scenario.section("transport")
@@ -156,7 +157,7 @@ class DriveSession:
         self.emulator = None
         if self.transport == "zmq":
             self.emulator = EmulatorProcess(scenario.emulator_path, payload_kg, payload_com_m, initial_q,
-                                            clock=scenario.section("cycle").get("clock", "lockstep"))
+                                            clock=self.clock)
             self.link = ZmqLink(self.emulator.endpoint, float(table.get("timeout_s", 2.0)))
         elif self.transport == "ethercat":
             # A real bus (or emulated slaves someone started on a veth pair): hil starts nothing,
@@ -216,7 +217,7 @@ class DriveSession:
 def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model_source: str = "auto",
                    log_path: Path | None = None, reference: Reference | None = None,
                    progress=None, payload_com_m=None, transport: str | None = None,
-                   ifname: str | None = None) -> RunResult:
+                   ifname: str | None = None, clock: str | None = None) -> RunResult:
     started = time.monotonic()
     period_s = scenario.period_s
     experiment = scenario.section("experiment")
@@ -238,7 +239,7 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
                 "curve_start_index": reference.curve_start_index,
                 "curve_end_index": getattr(reference, "curve_end_index", -1),
                 "joints": scenario.joint_names}
-    session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"], transport, ifname)
+    session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"], transport, ifname, clock)
     with session:
         # The writer process starts before the drives are enabled: its start-up takes longer than
         # the emulator's 100 ms communication watchdog.
