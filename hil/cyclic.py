@@ -75,6 +75,7 @@ class RealtimeOptions:
     lock_memory: bool = True
     dma_latency: bool = True
     timer_slack_ns: int | None = 1
+    emulator_priority: int | None = None   # default: priority − 1
 
     @classmethod
     def from_table(cls, table: dict) -> "RealtimeOptions":
@@ -89,6 +90,11 @@ class RealtimeOptions:
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 99:
                 raise ValueError(f"cycle.rt_priority = {v!r} must be an integer in [1, 99]")
             opts.priority = v
+        if table.get("emulator_rt_priority") is not None:
+            v = table["emulator_rt_priority"]
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 99:
+                raise ValueError(f"cycle.emulator_rt_priority = {v!r} must be an integer in [1, 99]")
+            opts.emulator_priority = v
         if table.get("cpus") is not None:
             v = table["cpus"]
             if (not isinstance(v, list) or not v
@@ -221,9 +227,90 @@ class _KeepAlive:
             raise self.error
 
 
-def _prepare(session, opts: RealtimeOptions, period_s: float):
+def _fifo_threads(pid: int, priority: int, skip: set[int] = frozenset()) -> tuple[int, int, str]:
+    """SCHED_FIFO at ``priority`` for every thread of process ``pid`` (except ``skip``).
+    Returns (threads set, threads seen, first error)."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError as error:
+        return 0, 0, errno_name(error)
+    done, error = 0, ""
+    for tid in tids:
+        if tid in skip:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            done += 1
+        except OSError as e:
+            error = error or errno_name(e)
+    return done, len(tids) - len(skip & set(tids)), error
+
+
+def _other_threads(pid: int, tids) -> None:
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
+def errno_name(error: OSError) -> str:
+    import errno
+
+    return errno.errorcode.get(error.errno, str(error)) if error.errno else str(error)
+
+
+def _emulator_step(session, priority: int | None):
+    """The emulator process hil started (if any): all its threads at SCHED_FIFO ``priority``
+    and its timer slack at 1 ns (/proc/PID/timerslack_ns), so its 1 kHz plant clock and its
+    answers are not queued behind ordinary processes. Needs root / CAP_SYS_NICE."""
+    from hil.rt import RtSetting
+
+    process = getattr(getattr(session, "emulator", None), "process", None)
+    if process is None:
+        return RtSetting("emulator", False, "not started by hil (nothing to tune)")
+    pid = process.pid
+    parts, ok = [], False
+    try:
+        with open(f"/proc/{pid}/timerslack_ns", "w") as handle:
+            handle.write("1")
+        parts.append("timer slack 1 ns")
+        ok = True
+    except OSError as error:
+        parts.append(f"timer slack not set ({errno_name(error)})")
+    if priority is None:
+        parts.append("SCHED_FIFO not requested")
+    else:
+        done, seen, error = _fifo_threads(pid, priority)
+        ok = ok or done > 0
+        parts.append(f"SCHED_FIFO {priority} on {done}/{seen} threads" + (f" ({error})" if error else ""))
+    return RtSetting("emulator", ok, f"pid {pid}: " + ", ".join(parts))
+
+
+def _warm_up(session, law, scaling, reference) -> None:
+    """One dry cycle on a copy of the law: first calls initialise libraries lazily (LAPACK's
+    thread pool: 8 ms on the first set_applied_torque after mlockall)."""
+    import copy
+
+    try:
+        shadow = copy.deepcopy(law)
+    except Exception:  # noqa: BLE001 - a law that cannot be copied just gets no warm-up
+        return
+    tx = session.tx
+    q = scaling.counts_to_position(tx["position"])
+    qd = scaling.counts_to_velocity(tx["velocity"])
+    shadow.reset(q, qd)
+    q_d, qd_d, qdd_d = reference.sample(0)
+    for _ in range(3):
+        tau = shadow.step(q, qd, q_d, qd_d, qdd_d)
+        permille = scaling.torque_to_permille(tau)
+        if hasattr(shadow, "set_applied_torque"):
+            shadow.set_applied_torque(scaling.permille_to_torque(permille))
+
+
+def _prepare(session, law, reference, opts: RealtimeOptions, period_s: float):
     """Apply the RT settings (keep-alive running); returns (settings, undo)."""
-    from hil.rt import prepare_realtime
+    from hil.rt import RtSetting, prepare_realtime
 
     try:
         old_affinity = os.sched_getaffinity(0)
@@ -231,16 +318,33 @@ def _prepare(session, opts: RealtimeOptions, period_s: float):
         old_param = os.sched_getparam(0)
     except (AttributeError, OSError):
         old_affinity = old_policy = old_param = None
+    fifo_tids: list[int] = []
     with _KeepAlive(session, period_s):
+        _warm_up(session, law, session.scaling, reference)
         settings = prepare_realtime(priority=opts.priority, cpus=opts.cpus,
                                     lock_memory=opts.lock_memory, dma_latency=opts.dma_latency,
                                     timer_slack_ns=opts.timer_slack_ns)
     applied = {s.name: s.applied for s in settings}
+    # The process's other threads (ZeroMQ's I/O thread carries every exchange) at the same priority.
+    if applied.get("sched_fifo"):
+        me = threading.get_native_id()
+        done, seen, error = _fifo_threads(os.getpid(), opts.priority, {me})
+        fifo_tids = [int(t) for t in os.listdir(f"/proc/{os.getpid()}/task") if int(t) != me]
+        settings.append(RtSetting("io_threads", done > 0,
+                                  f"SCHED_FIFO {opts.priority} on {done}/{seen} other threads"
+                                  + (f" ({error})" if error else "")))
+    else:
+        settings.append(RtSetting("io_threads", False, "no SCHED_FIFO for the loop"))
+    emulator_priority = opts.emulator_priority
+    if emulator_priority is None and opts.priority is not None:
+        emulator_priority = max(1, opts.priority - 1)
+    settings.append(_emulator_step(session, emulator_priority))
 
     def undo() -> None:
         from hil.rt import restore
 
         restore()   # releases the DMA-latency request, unfreezes and re-enables the GC
+        _other_threads(os.getpid(), fifo_tids)
         try:
             if applied.get("sched_fifo") and old_policy is not None:
                 os.sched_setscheduler(0, old_policy, old_param)
@@ -310,7 +414,7 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
     if realtime:
         opts = options if options is not None else RealtimeOptions.from_table(
             session.scenario.section("cycle"))
-        stats.settings, undo = _prepare(session, opts, period_s)
+        stats.settings, undo = _prepare(session, law, reference, opts, period_s)
         console.note(format_rt_settings(stats.settings)
                      + f"\n  spin tail        {opts.spin_us:g} µs before each deadline")
         clk = DeadlineClock(period_ns, spin_ns=int(opts.spin_us * 1000))
