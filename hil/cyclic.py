@@ -227,26 +227,39 @@ class _KeepAlive:
             raise self.error
 
 
-def _fifo_threads(pid: int, priority: int, skip: set[int] = frozenset()) -> tuple[int, int, str]:
-    """SCHED_FIFO at ``priority`` for every thread of process ``pid`` (except ``skip``).
-    Returns (threads set, threads seen, first error)."""
-    try:
-        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    except OSError as error:
-        return 0, 0, errno_name(error)
+def _thread_ids(pid: int, main: bool) -> list[int]:
+    """The process's main thread (if ``main``) and its ZeroMQ I/O threads ("ZMQbg/IO/n"): the
+    threads an exchange passes through. Other threads (BLAS pools, ...) are left alone."""
+    out = []
+    for name in os.listdir(f"/proc/{pid}/task"):
+        tid = int(name)
+        if tid == pid:
+            if main:
+                out.append(tid)
+            continue
+        try:
+            with open(f"/proc/{pid}/task/{tid}/comm") as handle:
+                comm = handle.read().strip()
+        except OSError:
+            continue
+        if comm.startswith("ZMQbg/IO"):
+            out.append(tid)
+    return out
+
+
+def _fifo_threads(tids: list[int], priority: int) -> tuple[int, str]:
+    """SCHED_FIFO at ``priority`` for each thread id. Returns (threads set, first error)."""
     done, error = 0, ""
     for tid in tids:
-        if tid in skip:
-            continue
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
             done += 1
         except OSError as e:
             error = error or errno_name(e)
-    return done, len(tids) - len(skip & set(tids)), error
+    return done, error
 
 
-def _other_threads(pid: int, tids) -> None:
+def _other_threads(tids) -> None:
     for tid in tids:
         try:
             os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
@@ -281,9 +294,17 @@ def _emulator_step(session, priority: int | None):
     if priority is None:
         parts.append("SCHED_FIFO not requested")
     else:
-        done, seen, error = _fifo_threads(pid, priority)
+        try:
+            tids = _thread_ids(pid, main=True)
+        except OSError as error:
+            tids, failure = [], errno_name(error)
+        else:
+            failure = ""
+        done, error = _fifo_threads(tids, priority)
+        error = error or failure
         ok = ok or done > 0
-        parts.append(f"SCHED_FIFO {priority} on {done}/{seen} threads" + (f" ({error})" if error else ""))
+        parts.append(f"SCHED_FIFO {priority} on {done}/{len(tids)} threads (main, ZeroMQ I/O)"
+                     + (f" ({error})" if error else ""))
     return RtSetting("emulator", ok, f"pid {pid}: " + ", ".join(parts))
 
 
@@ -327,12 +348,15 @@ def _prepare(session, law, reference, opts: RealtimeOptions, period_s: float):
     applied = {s.name: s.applied for s in settings}
     # The process's other threads (ZeroMQ's I/O thread carries every exchange) at the same priority.
     if applied.get("sched_fifo"):
-        me = threading.get_native_id()
-        done, seen, error = _fifo_threads(os.getpid(), opts.priority, {me})
-        fifo_tids = [int(t) for t in os.listdir(f"/proc/{os.getpid()}/task") if int(t) != me]
+        try:
+            fifo_tids = [t for t in _thread_ids(os.getpid(), main=False)
+                         if t != threading.get_native_id()]
+        except OSError:
+            fifo_tids = []
+        done, error = _fifo_threads(fifo_tids, opts.priority)
         settings.append(RtSetting("io_threads", done > 0,
-                                  f"SCHED_FIFO {opts.priority} on {done}/{seen} other threads"
-                                  + (f" ({error})" if error else "")))
+                                  f"SCHED_FIFO {opts.priority} on {done}/{len(fifo_tids)} ZeroMQ I/O "
+                                  "threads" + (f" ({error})" if error else "")))
     else:
         settings.append(RtSetting("io_threads", False, "no SCHED_FIFO for the loop"))
     emulator_priority = opts.emulator_priority
@@ -344,7 +368,7 @@ def _prepare(session, law, reference, opts: RealtimeOptions, period_s: float):
         from hil.rt import restore
 
         restore()   # releases the DMA-latency request, unfreezes and re-enables the GC
-        _other_threads(os.getpid(), fifo_tids)
+        _other_threads(fifo_tids)
         try:
             if applied.get("sched_fifo") and old_policy is not None:
                 os.sched_setscheduler(0, old_policy, old_param)

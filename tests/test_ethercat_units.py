@@ -452,3 +452,13 @@ def test_veth_names_are_validated():
         with pytest.raises(ValueError):
             _check_name(bad)
     _check_name("hilm0")
+
+
+def test_shipped_esi_file_is_what_the_generator_writes():
+    """configs/arm6/hil_cst_drive.esi.xml cannot drift from the SII the emulated ESCs serve."""
+    from pathlib import Path
+
+    from drive_emulator.ethercat.esi import esi_for_config
+
+    configs = Path(__file__).resolve().parent.parent / "configs" / "arm6"
+    assert (configs / "hil_cst_drive.esi.xml").read_text() == esi_for_config(configs / "drives.toml")

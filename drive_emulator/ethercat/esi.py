@@ -121,18 +121,21 @@ def description_from_esi(xml_text: str) -> DeviceDescription:
         fmmus=tuple(f.text for f in device.findall("Fmmu")))
 
 
+def esi_for_config(emulator_config_path: str | Path) -> str:
+    """The ESI text of the drives an emulator config describes (identity, SM watchdog)."""
+    from drive_emulator.config import load_emulator_config
+    from drive_emulator.ethercat.device import drive_description
+
+    config = load_emulator_config(emulator_config_path)
+    return esi_xml(drive_description(config.identity, config.watchdog_timeout_s))
+
+
 if __name__ == "__main__":  # python -m drive_emulator.ethercat.esi OUT.xml [drives.toml]
     import sys
 
-    from drive_emulator.ethercat.device import drive_description
-
     if len(sys.argv) < 2:
-        sys.exit("usage: python -m drive_emulator.ethercat.esi OUT.xml [EMULATOR_CONFIG.toml]")
-    identity = {"vendor_id": 0x00000A1E, "product_code": 0x00402001, "revision": 1, "name": "hil CST drive"}
-    watchdog_s = 0.1
-    if len(sys.argv) > 2:
-        from drive_emulator.config import load_emulator_config
-
-        config = load_emulator_config(sys.argv[2])
-        identity, watchdog_s = config.identity, config.watchdog_timeout_s
-    print(write_esi(sys.argv[1], drive_description(identity, watchdog_s)))
+        sys.exit("usage: python -m drive_emulator.ethercat.esi OUT.xml [EMULATOR_CONFIG.toml] "
+                 "(default configs/arm6/drives.toml)")
+    config_path = sys.argv[2] if len(sys.argv) > 2 else Path(__file__).resolve().parents[2] / "configs/arm6/drives.toml"
+    Path(sys.argv[1]).write_text(esi_for_config(config_path))
+    print(sys.argv[1])
