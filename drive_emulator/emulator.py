@@ -90,8 +90,7 @@ class DriveEmulator:
         self.max_torque_nm = self.scaling.max_torque_nm
         self._stop_cycles = np.zeros(n, dtype=np.int64)
         self._stop_limit = int(round(QUICK_STOP_TIMEOUT_S / config.period_s))
-        self._last_controlword = np.zeros(n, dtype=np.uint16)
-        self._last_mode = np.zeros(n, dtype=np.int8)
+        self._last_command_bytes = b""
         for drive in self.drives:
             drive.on_change = self._drive_state_changed
         self._drive_state_changed()  # power-up: Switch on disabled, brakes on
@@ -130,13 +129,12 @@ class DriveEmulator:
         controlword = rx["controlword"]
         # The state machines only run when a controlword or mode changed, or a drive is mid-way
         # through a timed transition (fault reaction, quick stop): a steady cycle costs no Python loop.
-        if (self._busy or not np.array_equal(controlword, self._last_controlword)
-                or not np.array_equal(rx["mode"], self._last_mode)):
+        command_bytes = controlword.tobytes() + rx["mode"].tobytes()
+        if self._busy or command_bytes != self._last_command_bytes:
             for j, drive in enumerate(self.drives):
                 drive.apply_mode(int(rx["mode"][j]))
                 drive.apply_controlword(int(controlword[j]))
-            self._last_controlword[:] = controlword
-            self._last_mode[:] = rx["mode"]
+            self._last_command_bytes = command_bytes
             self._drive_state_changed()
 
         # Transport delay: write this cycle's command, read the one from `delay` cycles ago.
@@ -202,10 +200,11 @@ class DriveEmulator:
             velocity += self.rng.normal(0.0, noise.velocity_rad_s_std * self.counts_per_rad, n)
         if noise.torque_permille_std:
             torque_permille += self.rng.normal(0.0, noise.torque_permille_std, n)
-        # Position wraps like a 32-bit encoder counter; velocity and torque saturate.
+        # Position wraps like a 32-bit encoder counter; velocity and torque saturate (np.minimum and
+        # np.maximum: np.clip's wrapper costs several µs on a 6-element array).
         tx["position"] = ((np.rint(counts).astype(np.int64) + 2 ** 31) % INT32_MODULUS - 2 ** 31)
-        tx["velocity"] = np.clip(np.rint(velocity), -2 ** 31, 2 ** 31 - 1)
-        tx["torque_actual"] = np.clip(np.rint(torque_permille), -32768, 32767)
+        tx["velocity"] = np.minimum(np.maximum(np.rint(velocity), -2 ** 31), 2 ** 31 - 1)
+        tx["torque_actual"] = np.minimum(np.maximum(np.rint(torque_permille), -32768), 32767)
 
     # -- events ----------------------------------------------------------------------------------
     def communication_lost(self) -> None:
