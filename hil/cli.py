@@ -85,9 +85,16 @@ def cmd_run(args) -> int:
 
     scenario = load_scenario(args.config)
     payload = args.payload if args.payload is not None else scenario.section("experiment").get("payloads_kg", [0.0])[0]
+    clock = args.clock or scenario.section("cycle").get("clock", "lockstep")
+    label = f"{args.controller} {payload:g} kg"
+    if clock == "realtime":  # live status line, RT set-up report and rate-limited warnings
+        from hil.cyclic import StatusLine
+        progress = StatusLine(label)
+    else:
+        progress = _progress(label)
     result = run_experiment(scenario, args.controller, payload, model_source=args.model,
-                            log_path=args.log, progress=_progress(f"{args.controller} {payload:g} kg"),
-                            transport=args.transport, ifname=args.ifname)
+                            log_path=args.log, progress=progress,
+                            transport=args.transport, ifname=args.ifname, clock=clock)
     if args.json:
         print(json.dumps({"controller": result.controller, "payload_kg": result.payload_kg,
                           "model": result.model, "log": str(result.log_path),
@@ -155,6 +162,75 @@ def cmd_identify(args) -> int:
         print(f"{key:<4} hidden      " + "".join(f"{v:9.4f}" for v in report.friction_true[key]))
     for violation in report.violations:
         print(f"physical consistency: {violation}")
+    return 0
+
+
+def cmd_analyze(args) -> int:
+    from hil.analyze import analyze, format_report, json_safe
+
+    result, log = analyze(args.log)
+    if args.plot:
+        from hil.plots import write_plots
+
+        result["plots"] = [str(p) for p in write_plots(log, args.plot)]
+    if args.json:
+        print(json.dumps(json_safe(result), allow_nan=False))
+        return 0
+    print(format_report(result, log))
+    if args.plot:
+        print("\nplots: " + ", ".join(result["plots"]))
+    return 0
+
+
+class _StdoutToStderr:
+    """fd 1 → fd 2 while measuring, so that C libraries and child processes (pybullet prints its
+    build time on stdout) cannot corrupt the --json output."""
+
+    def __enter__(self):
+        import os
+
+        sys.stdout.flush()
+        self.saved = os.dup(1)
+        os.dup2(2, 1)
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        sys.stdout.flush()
+        os.dup2(self.saved, 1)
+        os.close(self.saved)
+
+
+def cmd_bench(args) -> int:
+    from hil import bench
+
+    if args.transport == "ethercat":
+        with _StdoutToStderr():
+            result = {"ethercat": bench.ethercat_bench(args.seconds, clock=args.ethercat_clock)}
+        if args.json:
+            print(json.dumps(result))
+            return 0
+        e = result["ethercat"]
+        print(f"EtherCAT LRW, {e['n_drives']} drives on a veth pair, clock {e['clock']}: {e['cycles']} cycles, "
+              f"round trip p50 {e['rtt_p50_us']:.1f} µs, p99 {e['rtt_p99_us']:.1f} µs, max {e['rtt_max_us']:.0f} µs; "
+              f"wake lateness p99 {e['wake_lateness_p99_us']:.1f} µs; 1 kHz overruns {e['overruns']} "
+              f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
+              f"WKC errors {e['wkc_errors']}")
+        return 0
+    from hil.cyclic import StatusLine
+
+    scenario = load_scenario(args.config)
+    say = (lambda text: None) if args.json else (lambda text: print(f"hil bench: {text}", file=sys.stderr))
+    with _StdoutToStderr():
+        result = bench.run_bench(scenario, args.seconds, progress=StatusLine("realtime"), say=say,
+                                 cyclictest=not args.no_cyclictest, lockstep_seconds=args.lockstep_seconds)
+    if args.json:
+        from hil.analyze import json_safe
+
+        print(json.dumps(json_safe(result), allow_nan=False))
+        return 0
+    print(bench.format_bench(result))
     return 0
 
 
@@ -228,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zmq: hil starts an emulator process (default); ethercat: pysoem master on "
                           "--ifname, to real drives or to `hil emulate --transport ethercat`")
     run.add_argument("--ifname", help="network interface of the EtherCAT bus")
+    run.add_argument("--clock", choices=("lockstep", "realtime"),
+                     help="lockstep: each exchange advances the plant one period, as fast as it goes "
+                          "(deterministic, the CI default); realtime: the loop runs on 1 ms absolute "
+                          "deadlines against an emulator on its own 1 kHz clock, with SCHED_FIFO, "
+                          "mlockall, /dev/cpu_dma_latency when permitted (see [cycle] in the scenario; "
+                          "default: [cycle].clock)")
     run.set_defaults(func=cmd_run)
 
     compare = sub.add_parser(
@@ -252,6 +334,38 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--json", action="store_true",
                        help='print {"base_parameters", "condition_number", "validation_nrmse", "friction_rel_error"}')
     ident.set_defaults(func=cmd_identify)
+
+    analyze = sub.add_parser(
+        "analyze", help="timing and tracking summary of a cycle log (text, --json, --plot PNGs)",
+        description="Timing: p50/p99/p99.9/max wake lateness and cycle time, overruns, skipped ticks, "
+                    "read/compute/write split, log-count histograms. Tracking: per-joint RMSE, mean and "
+                    "max error over the curve, peak torque and disturbance estimate.")
+    analyze.add_argument("log", type=Path, help="a .cyclelog written by hil run / compare / bench")
+    analyze.add_argument("--plot", type=Path, metavar="DIR",
+                         help="write PNGs to DIR: lateness_hist, cycle_time, tracking, tracking_error, "
+                              "disturbance, torque")
+    analyze.add_argument("--json", action="store_true", help="print one JSON object")
+    analyze.set_defaults(func=cmd_analyze)
+
+    bench_cmd = sub.add_parser(
+        "bench", help="measure the 1 kHz loop: real time vs cyclictest, lockstep speed, the parts",
+        description="In one run on this machine: (a) a real-time run of --seconds against the emulator "
+                    "process, (b) cyclictest beside it (rt-tests: apt-get install rt-tests; null if "
+                    "missing), (c) lockstep speed in-process and over ZeroMQ, (d) controller step per "
+                    "law, plant step, exchange round trip. --transport ethercat (root): LRW round trip "
+                    "with 6 drives on a veth pair hil creates and removes.")
+    bench_cmd.add_argument("config", nargs="?", help=f"scenario TOML (default {DEFAULT_CONFIG.name})")
+    bench_cmd.add_argument("--seconds", type=float, default=60.0, help="real-time run length (default 60)")
+    bench_cmd.add_argument("--lockstep-seconds", type=float, default=5.0,
+                           help="simulated seconds of each lockstep speed run (default 5)")
+    bench_cmd.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest")
+    bench_cmd.add_argument("--transport", choices=("zmq", "ethercat"), default="zmq")
+    bench_cmd.add_argument("--ethercat-clock", choices=("lockstep", "realtime"), default="realtime",
+                           help="emulated ESCs' clock for --transport ethercat (default realtime)")
+    bench_cmd.add_argument("--json", action="store_true",
+                           help='print {"realtime", "cyclictest", "lockstep_x_realtime", '
+                                '"controller_step_us", "parts_us"}')
+    bench_cmd.set_defaults(func=cmd_bench)
 
     veth = sub.add_parser(
         "veth", help="create or remove a veth pair for EtherCAT frames between master and emulator (root)",

@@ -7,7 +7,8 @@ Two clocks (``session.clock`` or the ``clock`` argument; default the scenario's 
 
 * ``lockstep`` — the loop runs as fast as the link answers: each exchange advances the plant one
   period (deterministic; CI and ``hil compare``). Timing fields are filled (they profile the
-  loop), lateness, overrun and skipped are 0.
+  loop), lateness, overrun and skipped are 0. /dev/cpu_dma_latency is held at 0 during the loop
+  when permitted (``[cycle].lockstep_dma_latency = false`` to not): ~3x faster over ZeroMQ here.
 * ``realtime`` — the loop runs on a :class:`hil.clock.DeadlineClock`: deadline k+1 = deadline k +
   period, a sleep until ``spin_us`` before the deadline, then a spin. Missed ticks are skipped and
   counted, never caught up in a burst; the reference advances with the deadline grid (a skipped
@@ -63,14 +64,15 @@ class RealtimeOptions:
     """Real-time set-up of the loop; read from the scenario's ``[cycle]`` table.
 
     ``[cycle]`` keys (all optional): ``spin_us`` (spin tail before each deadline, 0 = sleep only;
-    default 100), ``rt_priority`` (SCHED_FIFO priority, 1-99; default none), ``cpus`` (CPU
-    affinity list; default none), ``lock_memory`` (mlockall; default true), ``dma_latency`` (hold
+    default 100), ``rt_priority`` (SCHED_FIFO priority of the loop and its ZeroMQ I/O thread,
+    1-99, 0 = off; default 80), ``emulator_rt_priority`` (the same for the emulator process hil
+    started; default rt_priority − 1), ``cpus`` (CPU affinity list; default none), ``lock_memory`` (mlockall; default true), ``dma_latency`` (hold
     /dev/cpu_dma_latency at 0; default true). Settings needing privileges are tried and reported
     (applied or not, and why); none is an error.
     """
 
     spin_us: float = 100.0
-    priority: int | None = None
+    priority: int | None = 80
     cpus: list[int] | None = None
     lock_memory: bool = True
     dma_latency: bool = True
@@ -87,9 +89,9 @@ class RealtimeOptions:
             opts.spin_us = float(v)
         if table.get("rt_priority") is not None:
             v = table["rt_priority"]
-            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 99:
-                raise ValueError(f"cycle.rt_priority = {v!r} must be an integer in [1, 99]")
-            opts.priority = v
+            if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 99:
+                raise ValueError(f"cycle.rt_priority = {v!r} must be an integer in [0, 99] (0 = off)")
+            opts.priority = v or None
         if table.get("emulator_rt_priority") is not None:
             v = table["emulator_rt_priority"]
             if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 99:
@@ -131,15 +133,23 @@ class LoopStats:
 
 
 class StatusLine:
-    """A progress bar / live one-line status on a terminal stream (stderr).
+    """A progress bar / live one-line status on a stream (stderr by default).
 
     Callable with a fraction (the bar, as the CLI's progress), plus ``status(text)`` (replaces the
-    line), ``note(text)`` and ``warn(text)`` (each on a line of its own above the live line).
+    live line), ``note(text)`` and ``warn(text)`` (each on a line of its own above it). On a stream
+    that is not a terminal nothing is redrawn: status lines are printed at most every
+    ``plain_interval_s`` and the bar only at the end.
     """
 
-    def __init__(self, label: str, stream=None) -> None:
+    def __init__(self, label: str, stream=None, plain_interval_s: float = 10.0) -> None:
         self.label = label
         self.stream = stream if stream is not None else sys.stderr
+        try:
+            self.tty = self.stream.isatty()
+        except (AttributeError, ValueError):
+            self.tty = False
+        self.plain_interval_s = plain_interval_s
+        self._next_plain = 0.0
         self._fraction = 0.0
         self._text = ""
 
@@ -150,13 +160,23 @@ class StatusLine:
 
     def __call__(self, fraction: float) -> None:
         self._fraction = fraction
-        self._draw("\n" if fraction >= 1.0 else "")
+        if self.tty:
+            self._draw("\n" if fraction >= 1.0 else "")
+        elif fraction >= 1.0:
+            print(f"{self.label}: done. {self._text}", file=self.stream, flush=True)
 
     def status(self, text: str) -> None:
         self._text = text
-        self._draw()
+        if self.tty:
+            self._draw()
+        elif time.monotonic() >= self._next_plain:
+            print(f"{self.label}: {text}", file=self.stream, flush=True)
+            self._next_plain = time.monotonic() + self.plain_interval_s
 
     def _line(self, text: str) -> None:
+        if not self.tty:
+            print(text, file=self.stream, flush=True)
+            return
         print(f"\r{text:<110}", file=self.stream, flush=True)
         if self._fraction > 0 or self._text:
             self._draw()
@@ -385,6 +405,22 @@ def _prepare(session, law, reference, opts: RealtimeOptions, period_s: float):
     return settings, undo
 
 
+def hold_dma_latency() -> int | None:
+    """Open /dev/cpu_dma_latency and request 0 µs (CPUs stay out of deep idle states while the fd
+    is open). Returns the fd, or None when not permitted / not present. In lockstep this alone makes
+    the ZeroMQ exchange ~3x faster on this VM (every exchange wakes an idle CPU twice)."""
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY | os.O_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        os.write(fd, (0).to_bytes(4, sys.byteorder, signed=True))
+    except OSError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def format_rt_settings(settings) -> str:
     from hil.rt import format_settings
 
@@ -421,7 +457,6 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
     minimum, maximum = np.minimum, np.maximum
     isfinite = math.isfinite
     sample = reference.sample
-    last = len(reference.t_s) - 1
 
     # Cached views of the log record (no dict lookups in the loop).
     f = writer.fields
@@ -434,18 +469,9 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
     push = writer.push
 
     undo = None
+    dma_fd = None
     realtime = mode == "realtime"
-    if realtime:
-        opts = options if options is not None else RealtimeOptions.from_table(
-            session.scenario.section("cycle"))
-        stats.settings, undo = _prepare(session, law, reference, opts, period_s)
-        console.note(format_rt_settings(stats.settings)
-                     + f"\n  spin tail        {opts.spin_us:g} µs before each deadline")
-        clk = DeadlineClock(period_ns, spin_ns=int(opts.spin_us * 1000))
-        wait = clk.wait
     tx = session.tx
-    status_ok = b""   # statuswords last checked to be Operation enabled
-    law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
     now = time.monotonic_ns
     started = now()
     overruns = skipped_total = 0
@@ -455,6 +481,20 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
     k = 0          # grid tick = reference index
     n = 0          # cycles run
     try:
+        if realtime:
+            opts = options if options is not None else RealtimeOptions.from_table(
+                session.scenario.section("cycle"))
+            stats.settings, undo = _prepare(session, law, reference, opts, period_s)
+            console.note(format_rt_settings(stats.settings)
+                         + f"\n  spin tail        {opts.spin_us:g} µs before each deadline")
+            clk = DeadlineClock(period_ns, spin_ns=int(opts.spin_us * 1000))
+            wait = clk.wait
+        elif session.scenario.section("cycle").get("lockstep_dma_latency", True):
+            dma_fd = hold_dma_latency()
+        status_ok = b""   # statuswords last checked to be Operation enabled
+        tx = session.tx   # the keep-alive may have exchanged meanwhile
+        law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
+        started = now()
         if realtime:
             clk.start()
         while k < steps:
@@ -474,7 +514,7 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
             # read
             q = divide(tx["position"], counts_per_rad)
             qd = divide(tx["velocity"], counts_per_rad)
-            q_d, qd_d, qdd_d = sample(k if k < last else last)
+            q_d, qd_d, qdd_d = sample(k)
             t1 = now()
             # compute
             tau = law.step(q, qd, q_d, qd_d, qdd_d)
@@ -496,21 +536,21 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
             # log
             f_t[...] = k * period_s
             f_cycle[...] = k
-            f_q[:] = q
-            f_qd[:] = qd
-            f_qr[:] = q_d
-            f_qdr[:] = qd_d
-            f_qddr[:] = qdd_d
-            f_tau[:] = tau
-            f_dhat[:] = law.d_hat
-            f_cw[:] = rx["controlword"]
-            f_tt[:] = permille
+            f_q[...] = q
+            f_qd[...] = qd
+            f_qr[...] = q_d
+            f_qdr[...] = qd_d
+            f_qddr[...] = qdd_d
+            f_tau[...] = tau
+            f_dhat[...] = law.d_hat
+            f_cw[...] = rx["controlword"]
+            f_tt[...] = permille
             sw = tx_new["statusword"]
-            f_sw[:] = sw
-            f_pos[:] = tx_new["position"]
-            f_vel[:] = tx_new["velocity"]
-            f_tq[:] = tx_new["torque_actual"]
-            f_err[:] = tx_new["error_code"]
+            f_sw[...] = sw
+            f_pos[...] = tx_new["position"]
+            f_vel[...] = tx_new["velocity"]
+            f_tq[...] = tx_new["torque_actual"]
+            f_err[...] = tx_new["error_code"]
             f_read[...] = t1 - t0
             f_comp[...] = t2 - t1
             f_write[...] = t3 - t2
@@ -519,7 +559,7 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
             t4 = now()
             cyc = t4 - t0
             f_cyc[...] = cyc
-            over = late + cyc > period_ns
+            over = realtime and late + cyc > period_ns
             f_over[...] = over
             push()
             tx = tx_new
@@ -567,6 +607,8 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
         session.tx = tx
         if undo is not None:
             undo()
+        if dma_fd is not None:
+            os.close(dma_fd)
     stats.cycles = n
     stats.ticks = k
     stats.overruns = overruns

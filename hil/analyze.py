@@ -1,0 +1,156 @@
+"""`hil analyze LOG`: the timing and tracking summary of one cycle log.
+
+Timing (hil/stats.py definitions): lateness = wake − deadline, cycle time = wake → end of the
+cycle's work (read + compute + write + log copies), overrun = the work ended after the next
+deadline, skipped = grid ticks skipped. p50/p99/p99.9/max, overruns count and %, skipped ticks,
+the read/compute/write split, and a log-count text histogram.
+
+Tracking: per joint RMSE, mean |e| and max |e| of e = q_d − q in degrees over the curve phase
+(records whose ``cycle`` lies in the header's [curve_start_index, curve_end_index), the same window
+as ``hil run``), plus the peak commanded torque and disturbance estimate.
+
+A lockstep log has no deadlines (lateness 0, no overruns): its timing is the loop's profile.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from hil.cyclelog import CycleLog, read_cycle_log
+from hil.stats import format_timing_summary, percentiles, text_histogram, timing_summary
+
+
+def log_clock(log: CycleLog) -> str:
+    """"realtime" or "lockstep": the header's clock if written, else what the timing fields say."""
+    clock = log.metadata.get("clock")
+    if clock in ("realtime", "lockstep"):
+        return clock
+    if len(log) and (np.any(log["lateness_ns"] != 0) or np.any(log["skipped"] != 0)
+                     or np.any(log["overrun"] != 0)):
+        return "realtime"
+    return "lockstep"
+
+
+def period_ns(log: CycleLog) -> int:
+    return int(round(float(log.metadata.get("period_s", 0.001)) * 1e9))
+
+
+def curve_window(log: CycleLog) -> np.ndarray:
+    """Boolean mask of the records in the curve phase (by cycle index, so skipped ticks in a
+    real-time log do not shift the window). No window in the header: every record."""
+    cycle = log["cycle"]
+    start = log.metadata.get("curve_start_index")
+    end = log.metadata.get("curve_end_index")
+    mask = np.ones(len(log), dtype=bool)
+    if isinstance(start, int) and start >= 0:
+        mask &= cycle >= start
+    if isinstance(end, int) and end >= 0:
+        mask &= cycle < end
+    if not mask.any():
+        mask[:] = True
+    return mask
+
+
+def tracking_summary(log: CycleLog) -> dict:
+    """Per-joint tracking errors (deg) over the curve window, peak |τ| (N·m) and |d̂| (rad/s²)."""
+    mask = curve_window(log)
+    if len(log) == 0:
+        n = log.n_joints
+        nan = [math.nan] * n
+        return {"records": 0, "rmse_deg": nan, "mean_abs_deg": nan, "max_abs_deg": nan,
+                "mean_rmse_deg": math.nan, "max_abs_tau_nm": nan, "max_abs_d_hat": nan,
+                "window": [None, None]}
+    error = np.rad2deg(log["q_d"][mask] - log["q"][mask])
+    rmse = np.sqrt(np.mean(error ** 2, axis=0))
+    cycles = log["cycle"][mask]
+    return {
+        "records": int(mask.sum()),
+        "window": [int(cycles[0]), int(cycles[-1])],
+        "rmse_deg": rmse.tolist(),
+        "mean_abs_deg": np.mean(np.abs(error), axis=0).tolist(),
+        "max_abs_deg": np.max(np.abs(error), axis=0).tolist(),
+        "mean_rmse_deg": float(np.mean(rmse)),
+        "max_abs_tau_nm": np.max(np.abs(log["tau_cmd"][mask]), axis=0).tolist(),
+        "max_abs_d_hat": np.max(np.abs(log["d_hat"][mask]), axis=0).tolist(),
+    }
+
+
+def timing(log: CycleLog) -> dict:
+    """timing_summary of the log plus the clock and the read/compute/write split (µs)."""
+    summary = timing_summary(log["lateness_ns"], log["cycle_ns"], log["overrun"], log["skipped"],
+                             period_ns(log))
+    summary["clock"] = log_clock(log)
+    summary["parts_us"] = {name: percentiles(log[f"{name}_ns"] / 1e3)
+                           for name in ("read", "compute", "write")}
+    return summary
+
+
+def analyze(path: str | Path) -> tuple[dict, CycleLog]:
+    """The whole summary of a log file (JSON-ready except NaN, see :func:`json_safe`)."""
+    log = read_cycle_log(path)
+    meta = log.metadata
+    result = {
+        "log": str(path),
+        "controller": meta.get("controller"), "payload_kg": meta.get("payload_kg"),
+        "model": meta.get("model"), "joints": meta.get("joints"),
+        "records": len(log), "dropped": log.dropped, "complete": log.complete,
+        "truncated": log.truncated,
+        "timing": timing(log),
+        "tracking": tracking_summary(log),
+    }
+    return result, log
+
+
+def json_safe(value):
+    """NaN/inf → None, numpy scalars → Python numbers, recursively (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return v if math.isfinite(v) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def format_report(result: dict, log: CycleLog) -> str:
+    t = result["timing"]
+    tr = result["tracking"]
+    head = (f"{result['log']}: {result['records']} cycles, controller {result['controller']}, "
+            f"payload {result['payload_kg']} kg, model {result['model']}, clock {t['clock']}")
+    lines = [head]
+    if result["dropped"]:
+        lines.append(f"warning: {result['dropped']} records were dropped by the log writer")
+    if result["truncated"] or not result["complete"]:
+        lines.append("warning: the log is incomplete (no footer or a torn last chunk)")
+    lines += ["", "timing" + ("" if t["clock"] == "realtime"
+                              else " (lockstep: no deadlines, so no lateness or overruns; the "
+                                   "cycle times profile the loop)"),
+              format_timing_summary(t)]
+    parts = t["parts_us"]
+    lines.append(f"{'  read':<12}" + "".join(f"{parts['read'][c]:>10.1f}" for c in ("p50", "p99", "p999", "max", "mean")))
+    lines.append(f"{'  compute':<12}" + "".join(f"{parts['compute'][c]:>10.1f}" for c in ("p50", "p99", "p999", "max", "mean")))
+    lines.append(f"{'  write':<12}" + "".join(f"{parts['write'][c]:>10.1f}" for c in ("p50", "p99", "p999", "max", "mean")))
+    if t["clock"] == "realtime":
+        lines += ["", "wake lateness (µs), log-count histogram:", text_histogram(log["lateness_ns"] / 1e3)]
+    lines += ["", "cycle time (µs), log-count histogram:", text_histogram(log["cycle_ns"] / 1e3)]
+    n = len(tr["rmse_deg"])
+    joints = result.get("joints") or [f"joint {j + 1}" for j in range(n)]
+    window = tr["window"]
+    lines += ["", f"tracking error q_d − q over the curve (cycles {window[0]}..{window[1]}, "
+                  f"{tr['records']} records):",
+              f"{'':<13}" + "".join(f"{str(name)[:10]:>11}" for name in joints) + f"{'mean':>11}"]
+    for label, key, fmt in (("RMSE deg", "rmse_deg", "11.5f"), ("mean|e| deg", "mean_abs_deg", "11.5f"),
+                            ("max|e| deg", "max_abs_deg", "11.5f"), ("max|τ| N·m", "max_abs_tau_nm", "11.2f"),
+                            ("max|d̂| rad/s²", "max_abs_d_hat", "11.3f")):
+        values = tr[key]
+        mean = float(np.mean(values)) if values else math.nan
+        lines.append(f"{label:<13}" + "".join(format(v, fmt) for v in values) + format(mean, fmt))
+    return "\n".join(lines)

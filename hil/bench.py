@@ -1,0 +1,522 @@
+"""`hil bench`: timing of the 1 kHz loop and of its parts, all measured in one run on this machine.
+
+(a) ``realtime``  — a real-time run of N seconds (default 60): PPC+STDO along the scenario's curve
+    (laps added to fill N s) against a `hil emulate --clock realtime` process; lateness, cycle time,
+    overruns and skipped ticks from its cycle log.
+(b) ``cyclictest`` — rt-tests' cyclictest for the same N seconds, started beside (a) (same
+    scheduling policy, priority and mlockall as the loop got); p50/p99/p99.9 from its 1 µs
+    histogram, max as it reports. None if cyclictest is not installed
+    (``apt-get install rt-tests``).
+(c) ``lockstep_x_realtime`` — lockstep speed (simulated s per wall s) of the same loop with the
+    emulator in this process (``inprocess``) and in its own process over ZeroMQ (``zmq``).
+(d) ``parts_us`` — the pieces: each law's step, the plant step, the whole emulator step, the
+    ZeroMQ exchange round trip (back-to-back, and paced in (a)), the lockstep exchange (round trip
+    + emulator step), the loop's own read and log-copy time.
+
+Every figure is an observation of one run on a shared machine (other processes, the hypervisor):
+compare ratios within one run; no figure here is asserted anywhere.
+
+``--transport ethercat`` (root) runs drive_emulator/ethercat/bench.py instead: LRW round trip of
+6 emulated drives on its own veth pair at 1 kHz, with overruns.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from controller.laws import LAW_NAMES, make_law
+from controller.trajectory import build_reference
+from hil.config import Scenario
+from hil.cyclelog import CycleLogWriter, read_cycle_log
+from hil.cyclic import RealtimeOptions, track
+from hil.runner import DriveSession, enable_drives, load_model, read_scaling
+from hil.stats import timing_summary
+from transport import cia402, pdo
+
+CYCLICTEST = "cyclictest"
+HIST_MAX_US = 20_000
+
+
+# ------------------------------------------------------------------------------ helpers
+def _p(values_ns, scale: float = 1e3) -> dict:
+    """p50/p99 of ns values in µs (plus p999 and max)."""
+    a = np.asarray(values_ns, dtype=np.float64) / scale
+    if a.size == 0:
+        return {"p50": None, "p99": None, "p999": None, "max": None}
+    p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+    return {"p50": float(p50), "p99": float(p99), "p999": float(p999), "max": float(a.max())}
+
+
+def _time_calls(fn, n: int) -> np.ndarray:
+    out = np.empty(n, dtype=np.int64)
+    clock = time.perf_counter_ns
+    for i in range(n):
+        t0 = clock()
+        fn(i)
+        out[i] = clock() - t0
+    return out
+
+
+class InProcessLink:
+    """The emulator in this process behind the Link interface (lockstep: exchange = one step)."""
+
+    def __init__(self, emulator) -> None:
+        self.emulator = emulator
+        self.n_drives = emulator.n_drives
+        self.drive_names = list(emulator.drive_names)
+
+    def open(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+    def read_parameter(self, drive: int, index: int, subindex: int = 0):
+        return self.emulator.object_dictionary(drive).read(index, subindex)
+
+    def write_parameter(self, drive: int, index: int, subindex: int, value: int) -> None:
+        self.emulator.object_dictionary(drive).write(index, subindex, value)
+
+    def exchange(self, rx: np.ndarray) -> np.ndarray:
+        return self.emulator.exchange(rx)
+
+
+class InProcessSession:
+    """A DriveSession with the emulator in this process (lockstep only)."""
+
+    clock = "lockstep"
+
+    def __init__(self, scenario: Scenario, payload_kg: float, payload_com_m=None) -> None:
+        from drive_emulator.config import load_emulator_config
+        from drive_emulator.emulator import DriveEmulator
+
+        self.scenario = scenario
+        self.n = len(scenario.joint_names)
+        config = load_emulator_config(scenario.emulator_path, payload_mass_kg=payload_kg,
+                                      payload_com_m=payload_com_m)
+        home = np.array(scenario.section("trajectory")["home_q_rad"], dtype=float)
+        self.emulator = DriveEmulator(config, initial_q=home)
+        self.link = InProcessLink(self.emulator)
+
+    def __enter__(self) -> "InProcessSession":
+        for d in range(self.n):
+            self.link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
+        self.scaling = read_scaling(self.link)
+        self.rx = pdo.rx_image(self.n)
+        self.rx["mode"] = cia402.MODE_CST
+        self.tx = self.link.exchange(self.rx)
+        return self
+
+    def enable(self, hold_torque_nm) -> None:
+        def hold(tx):
+            return self.scaling.torque_to_permille(hold_torque_nm(self.scaling.counts_to_position(tx["position"])))
+        self.tx = enable_drives(self.link, self.rx, self.tx, hold)
+
+    def __exit__(self, *exc) -> None:
+        self.emulator.close()
+
+
+def long_reference(scenario: Scenario, seconds: float):
+    """The scenario's reference with enough laps of the curve to fill `seconds`."""
+    table = dict(scenario.section("trajectory"))
+    lap_s = float(table["period_s"])
+    fixed_s = 4.0   # approach + settle + ramps, generously
+    table["laps"] = max(int(table.get("laps", 1)), int(math.ceil(max(seconds - fixed_s, 0) / lap_s)) + 1)
+    return build_reference(scenario.urdf_path, scenario.flange_frame, table, scenario.period_s)
+
+
+def _metadata(scenario: Scenario, controller: str, payload_kg: float, reference, clock: str, purpose: str) -> dict:
+    return {"controller": controller, "payload_kg": payload_kg, "scenario": str(scenario.path),
+            "period_s": scenario.period_s, "clock": clock, "purpose": purpose,
+            "curve_start_index": reference.curve_start_index,
+            "curve_end_index": getattr(reference, "curve_end_index", -1),
+            "joints": scenario.joint_names}
+
+
+# ------------------------------------------------------------------------------ cyclictest
+class Cyclictest:
+    """cyclictest in the background: one thread, clock_nanosleep, 1 µs histogram."""
+
+    def __init__(self, seconds: float, interval_us: int = 1000, priority: int | None = None,
+                 mlock: bool = False, executable: str | None = None) -> None:
+        self.executable = executable or shutil.which(CYCLICTEST)
+        self.interval_us = interval_us
+        self.process = None
+        self.command: list[str] = []
+        self.error: str | None = None
+        if self.executable is None:
+            self.error = "cyclictest not found (install rt-tests: apt-get install rt-tests)"
+            return
+        self.command = [self.executable, "-q", "-i", str(interval_us), "-h", str(HIST_MAX_US),
+                        "-D", f"{max(1, int(round(seconds)))}", "-p", str(priority or 0)]
+        if mlock:
+            self.command.append("-m")
+        self.process = subprocess.Popen(self.command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                        text=True)
+
+    def result(self, timeout_s: float = 30.0) -> dict | None:
+        if self.process is None:
+            return None
+        try:
+            out, err = self.process.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            out, err = self.process.communicate()
+        if self.process.returncode != 0:
+            self.error = f"cyclictest exited with {self.process.returncode}: {err.strip()[-300:]}"
+            return None
+        parsed = parse_cyclictest_histogram(out, self.interval_us)
+        if parsed is None:
+            self.error = "cyclictest printed no histogram"
+        return parsed
+
+
+def parse_cyclictest_histogram(text: str, period_us: float = 1000.0) -> dict | None:
+    """cyclictest -h output → {"p50", "p99", "p999", "max", "min", "count", "overflows",
+    "late_fraction"} in µs; late_fraction = share of wakes ≥ one period late (the floor under the
+    loop's overruns: a wake that late leaves no time for the cycle's work).
+
+    Percentiles use numpy's linear definition over the samples as the histogram holds them (1 µs
+    bins, samples at the bin's value); overflows (≥ the histogram range) count as the range end.
+    """
+    bins: list[tuple[int, int]] = []
+    values: dict[str, int] = {}
+    for line in text.splitlines():
+        m = re.match(r"^(\d+)\s+(\d+)\s*$", line)
+        if m:
+            bins.append((int(m.group(1)), int(m.group(2))))
+            continue
+        m = re.match(r"^# (Total|Min Latencies|Max Latencies|Histogram Overflows):\s+(\d+)", line)
+        if m:
+            values[m.group(1)] = int(m.group(2))
+    if not bins:
+        return None
+    us = np.array([b for b, _ in bins], dtype=np.float64)
+    counts = np.array([c for _, c in bins], dtype=np.int64)
+    over = values.get("Histogram Overflows", 0)
+    samples = np.repeat(us, counts)
+    if over:
+        samples = np.concatenate([samples, np.full(over, float(HIST_MAX_US))])
+    if samples.size == 0:
+        return None
+    p50, p99, p999 = np.percentile(samples, [50, 99, 99.9])
+    return {"p50": float(p50), "p99": float(p99), "p999": float(p999),
+            "max": float(values.get("Max Latencies", samples.max())),
+            "min": float(values.get("Min Latencies", samples.min())),
+            "count": int(samples.size), "overflows": int(over),
+            "late_fraction": float(np.count_nonzero(samples >= period_us) / samples.size)}
+
+
+# ------------------------------------------------------------------------------ (a) + (b)
+def realtime_run(scenario: Scenario, seconds: float, controller: str = "ppc_stdo",
+                 payload_kg: float | None = None, log_path: Path | None = None,
+                 options: RealtimeOptions | None = None, cyclictest: bool = True,
+                 progress=None) -> dict:
+    """A real-time run of `seconds` against an emulator process; cyclictest beside it."""
+    experiment = scenario.section("experiment")
+    if payload_kg is None:
+        payload_kg = float(experiment.get("payloads_kg", [0.0])[0])
+    opts = options if options is not None else RealtimeOptions.from_table(scenario.section("cycle"))
+    reference = long_reference(scenario, seconds)
+    model, _ = load_model(scenario, "auto")
+    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
+    law = make_law(controller, model, scenario.period_s, scenario.controller_gains(controller),
+                   input_delay_steps=delay)
+    cycles = int(round(seconds / scenario.period_s))
+    ct = None
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
+        path = Path(log_path) if log_path is not None else Path(tmp) / "realtime.cyclelog"
+        try:
+            session = DriveSession(scenario, payload_kg, experiment.get("payload_com_m"),
+                                   scenario.section("trajectory")["home_q_rad"], clock="realtime")
+            with session:
+                with CycleLogWriter(path, session.n, _metadata(scenario, controller, payload_kg, reference,
+                                                               "realtime", "bench")) as writer:
+                    session.enable(model.gravity)
+                    if cyclictest:
+                        root = os.geteuid() == 0
+                        ct = Cyclictest(seconds, int(round(scenario.period_s * 1e6)),
+                                        priority=opts.priority if root else None,
+                                        mlock=opts.lock_memory and root)
+                    stats = track(session, law, reference, writer, progress, clock="realtime",
+                                  cycles=cycles, options=opts)
+            ct_result = ct.result(timeout_s=seconds + 30) if ct is not None else None
+        finally:
+            if ct is not None and ct.process is not None and ct.process.poll() is None:
+                ct.process.kill()
+                ct.process.wait()
+        log = read_cycle_log(path)
+    period_ns = int(round(scenario.period_s * 1e9))
+    summary = timing_summary(log["lateness_ns"], log["cycle_ns"], log["overrun"], log["skipped"], period_ns)
+    result = {
+        "seconds": seconds, "cycles": len(log), "controller": controller,
+        "lateness_us": _p(log["lateness_ns"]), "cycle_us": _p(log["cycle_ns"]),
+        "overruns": summary["overruns"], "overrun_fraction": summary["overrun_fraction"],
+        "skipped": summary["skipped_ticks"],
+        "read_us": _p(log["read_ns"]), "compute_us": _p(log["compute_ns"]), "write_us": _p(log["write_ns"]),
+        "dropped_records": log.dropped,
+        "settings": {s.name: {"applied": s.applied, "detail": s.detail} for s in stats.settings},
+        "cyclictest": ct_result,
+        "cyclictest_command": " ".join(ct.command) if ct is not None and ct.command else None,
+        "cyclictest_error": ct.error if ct is not None else "not run",
+    }
+    return result
+
+
+# ------------------------------------------------------------------------------ (c) lockstep
+def lockstep_speed(scenario: Scenario, transport: str, seconds_sim: float = 5.0,
+                   controller: str = "ppc_stdo", payload_kg: float | None = None,
+                   reference=None) -> dict:
+    """Simulated seconds per wall second of the loop (track only, not start-up), lockstep.
+
+    transport: "inprocess" (emulator in this process) or "zmq" (`hil emulate` process).
+    Returns {"x_realtime", "cycles", "wall_s", and the loop's timing parts from its log}.
+    """
+    experiment = scenario.section("experiment")
+    if payload_kg is None:
+        payload_kg = float(experiment.get("payloads_kg", [0.0])[0])
+    if reference is None:
+        reference = long_reference(scenario, seconds_sim)
+    model, _ = load_model(scenario, "auto")
+    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
+    law = make_law(controller, model, scenario.period_s, scenario.controller_gains(controller),
+                   input_delay_steps=delay)
+    cycles = int(round(seconds_sim / scenario.period_s))
+    if transport == "inprocess":
+        session = InProcessSession(scenario, payload_kg, experiment.get("payload_com_m"))
+    elif transport == "zmq":
+        session = DriveSession(scenario, payload_kg, experiment.get("payload_com_m"),
+                               scenario.section("trajectory")["home_q_rad"], clock="lockstep")
+    else:
+        raise ValueError(f"transport = {transport!r}; expected inprocess or zmq")
+    plant_ns: list[int] = []
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
+        path = Path(tmp) / f"lockstep-{transport}.cyclelog"
+        with session:
+            if transport == "inprocess":   # time every plant step of the run (~0.2 µs added)
+                plant = session.emulator.plant
+                plant_step, clock = plant.step, time.perf_counter_ns
+
+                def timed_step(tau, _step=plant_step, _clock=clock, _out=plant_ns.append):
+                    t0 = _clock()
+                    _step(tau)
+                    _out(_clock() - t0)
+                plant.step = timed_step
+            with CycleLogWriter(path, session.n, _metadata(scenario, controller, payload_kg, reference,
+                                                           "lockstep", f"bench {transport}")) as writer:
+                session.enable(model.gravity)
+                del plant_ns[:]
+                stats = track(session, law, reference, writer, clock="lockstep", cycles=cycles)
+        log = read_cycle_log(path)
+    log_ns = log["cycle_ns"] - log["read_ns"] - log["compute_ns"] - log["write_ns"]
+    out = {"x_realtime": stats.ticks * scenario.period_s / stats.wall_s, "cycles": stats.cycles,
+           "wall_s": stats.wall_s, "read_us": _p(log["read_ns"]), "compute_us": _p(log["compute_ns"]),
+           "write_us": _p(log["write_ns"]), "log_us": _p(log_ns), "cycle_us": _p(log["cycle_ns"]),
+           "states": {k: np.array(log[k][: min(len(log), 5000)]) for k in ("q", "qd", "q_d", "qd_d", "qdd_d")}}
+    if plant_ns:
+        out["plant_step_us"] = _p(plant_ns)
+        out["emulator_step_us"] = out["write_us"]   # in-process, the exchange is the emulator's step
+    return out
+
+
+# ------------------------------------------------------------------------------ (d) parts
+def controller_steps(scenario: Scenario, states: dict, n: int = 5000) -> dict:
+    """law.step per law on recorded states (q, q̇, references of a lockstep run), µs."""
+    model, _ = load_model(scenario, "auto")
+    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
+    m = len(states["q"])
+    out = {}
+    for name in LAW_NAMES:
+        law = make_law(name, model, scenario.period_s, scenario.controller_gains(name), input_delay_steps=delay)
+        law.reset(states["q"][0], states["qd"][0])
+        args = [tuple(np.ascontiguousarray(states[k][i % m]) for k in ("q", "qd", "q_d", "qd_d", "qdd_d"))
+                for i in range(min(n, m))]
+        for a in args[:50]:   # warm up
+            law.step(*a)
+        law.reset(states["q"][0], states["qd"][0])
+        out[name] = _p(_time_calls(lambda i: law.step(*args[i % len(args)]), n))
+    return out
+
+
+def zmq_round_trip(scenario: Scenario, n: int = 3000) -> dict:
+    """ZeroMQ exchange back-to-back against an emulator on its real-time clock (the answer carries
+    the latest inputs; no plant step inside the round trip), drives disabled."""
+    session = DriveSession(scenario, 0.0, None, scenario.section("trajectory")["home_q_rad"], clock="realtime")
+    with session:
+        link, rx = session.link, session.rx
+        for _ in range(200):
+            link.exchange(rx)
+        t = _time_calls(lambda i: link.exchange(rx), n)
+    return _p(t)
+
+
+_ECHO_SERVER = """
+import sys, zmq
+from transport import messages
+ctx = zmq.Context.instance(); sock = ctx.socket(zmq.ROUTER); sock.setsockopt(zmq.LINGER, 0)
+sock.bind(sys.argv[1]); print("ready", flush=True)
+while True:
+    frames = sock.recv_multipart()
+    m = messages.unpack(frames[-1])
+    if m["type"] == "stop":
+        break
+    sock.send_multipart(frames[:-1] + [messages.pack({"type": "pdo", "cycle": m["cycle"], "tx": b"x" * 90,
+                                                      "plant_cycle": 0})])
+"""
+
+
+def zmq_echo(n: int = 3000) -> dict:
+    """The transport floor: the link's request/reply (msgpack both ways, DEALER/ROUTER over ipc)
+    against a 10-line echo server process that does nothing else, back-to-back."""
+    import sys
+
+    import zmq
+
+    from transport import messages
+
+    endpoint = f"ipc://{tempfile.gettempdir()}/hil-echo-{os.getpid()}.sock"
+    server = subprocess.Popen([sys.executable, "-c", _ECHO_SERVER, endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        server.stdout.readline()
+        sock = zmq.Context.instance().socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(endpoint)
+        rx = pdo.rx_image(6).tobytes()
+
+        def once(i: int) -> None:
+            sock.send(messages.pack({"type": "pdo", "cycle": i, "rx": rx}))
+            if not sock.poll(2000):
+                raise TimeoutError("echo server did not answer")
+            messages.unpack(sock.recv())
+
+        for i in range(200):
+            once(i)
+        t = _time_calls(once, n)
+        sock.send(messages.pack({"type": "stop"}))
+        sock.close(linger=100)
+    finally:
+        try:
+            server.wait(5)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+        Path(endpoint[len("ipc://"):]).unlink(missing_ok=True)
+    return _p(t)
+
+
+# ------------------------------------------------------------------------------ all
+def run_bench(scenario: Scenario, seconds: float = 60.0, progress=None, say=None,
+              cyclictest: bool = True, lockstep_seconds: float = 5.0) -> dict:
+    """Everything of `hil bench` in one run; see the module docstring. Returns the JSON dict."""
+    say = say or (lambda text: None)
+    from hil.cyclic import hold_dma_latency
+
+    dma_fd = hold_dma_latency()   # every part measured with the CPUs kept out of deep idle states
+    try:
+        return _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, dma_fd is not None)
+    finally:
+        if dma_fd is not None:
+            os.close(dma_fd)
+
+
+def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, dma_held) -> dict:
+    say(f"lockstep in-process ({lockstep_seconds:g} simulated s) ...")
+    reference = long_reference(scenario, lockstep_seconds)
+    inproc = lockstep_speed(scenario, "inprocess", lockstep_seconds, reference=reference)
+    say(f"lockstep over ZeroMQ ({lockstep_seconds:g} simulated s) ...")
+    zmq_run = lockstep_speed(scenario, "zmq", lockstep_seconds, reference=reference)
+    say("controller steps, ZeroMQ round trip ...")
+    steps = controller_steps(scenario, inproc.pop("states"))
+    zmq_run.pop("states")
+    rtt = zmq_round_trip(scenario)
+    echo = zmq_echo()
+    say(f"real-time run, {seconds:g} s, cyclictest beside it ...")
+    rt = realtime_run(scenario, seconds, cyclictest=cyclictest, progress=progress)
+    keys = ("p50", "p99", "p999", "max")
+    parts = {
+        "controller_step": steps,
+        "plant_step": inproc["plant_step_us"],
+        "emulator_step": inproc["emulator_step_us"],
+        "zmq_echo": echo,
+        "zmq_exchange": rtt,
+        "zmq_exchange_paced": rt["write_us"],
+        "zmq_lockstep_exchange": zmq_run["write_us"],
+        "loop_read": inproc["read_us"],
+        "loop_compute": inproc["compute_us"],
+        "loop_log": inproc["log_us"],
+        "loop_compute_zmq": zmq_run["compute_us"],
+        "loop_cycle_inprocess": inproc["cycle_us"],
+        "loop_cycle_zmq": zmq_run["cycle_us"],
+    }
+    return {
+        "realtime": {"lateness_us": {k: rt["lateness_us"][k] for k in keys},
+                     "cycle_us": {k: rt["cycle_us"][k] for k in keys},
+                     "overrun_fraction": rt["overrun_fraction"], "skipped": rt["skipped"],
+                     "overruns": rt["overruns"], "cycles": rt["cycles"], "seconds": seconds,
+                     "read_us": rt["read_us"], "compute_us": rt["compute_us"], "write_us": rt["write_us"],
+                     "dropped_records": rt["dropped_records"], "settings": rt["settings"]},
+        "cyclictest": ({k: rt["cyclictest"][k] for k in keys} if rt["cyclictest"] else None),
+        "cyclictest_detail": rt["cyclictest"],
+        "cyclictest_note": rt["cyclictest_command"] if rt["cyclictest"] else rt["cyclictest_error"],
+        "lockstep_x_realtime": {"inprocess": inproc["x_realtime"], "zmq": zmq_run["x_realtime"]},
+        "controller_step_us": {k: steps["ppc_stdo"][k] for k in ("p50", "p99")},
+        "parts_us": parts,
+        "cpu_dma_latency_held": dma_held,
+        "machine": {"cpus": os.cpu_count(), "load_avg_1min_at_end": os.getloadavg()[0]},
+    }
+
+
+def ethercat_bench(seconds: float = 10.0, n_drives: int = 6, clock: str = "realtime",
+                   rt_priority: int | None = 80) -> dict:
+    """LRW round trip on a veth pair hil creates and removes (root): drive_emulator/ethercat/bench.py."""
+    from drive_emulator.ethercat.bench import bench_veth
+
+    if os.geteuid() != 0:
+        raise PermissionError("hil bench --transport ethercat needs root (veth pair, raw sockets)")
+    return bench_veth(n_drives, seconds, clock, rt_priority)
+
+
+def format_bench(result: dict) -> str:
+    """Human-readable report of :func:`run_bench`."""
+    def row(name, st, unit="µs"):
+        if st is None:
+            return f"  {name:<26} (not measured)"
+        cells = "".join(f"{k} {st[k]:>9.1f}  " for k in ("p50", "p99", "p999", "max") if st.get(k) is not None)
+        return f"  {name:<26} {cells}{unit}"
+
+    rt = result["realtime"]
+    lines = [f"real-time run: {rt['cycles']} cycles in {rt['seconds']:g} s, overruns {rt['overruns']} "
+             f"({100 * rt['overrun_fraction']:.3f} %), skipped ticks {rt['skipped']}, "
+             f"dropped log records {rt['dropped_records']}",
+             row("lateness", rt["lateness_us"]), row("cycle time", rt["cycle_us"]),
+             row("  read", rt["read_us"]), row("  compute", rt["compute_us"]),
+             row("  write (exchange)", rt["write_us"])]
+    if result["cyclictest"] is not None:
+        lines.append(row("cyclictest (beside it)", result["cyclictest"]))
+        detail = result.get("cyclictest_detail") or {}
+        if "late_fraction" in detail:
+            lines.append(f"  {'':<26} wakes ≥ 1 period late: {100 * detail['late_fraction']:.3f} % "
+                         f"(the floor under overruns)")
+    else:
+        lines.append(f"  cyclictest: null — {result.get('cyclictest_note')}")
+    lines.append("  set-up: " + ", ".join(f"{k} {'ON' if v['applied'] else 'off'}"
+                                          for k, v in rt["settings"].items()))
+    ls = result["lockstep_x_realtime"]
+    lines.append(f"lockstep: {ls['inprocess']:.1f}x real time in-process, {ls['zmq']:.1f}x over ZeroMQ")
+    lines.append("parts:")
+    parts = result["parts_us"]
+    for law, st in parts["controller_step"].items():
+        lines.append(row(f"step {law}", st))
+    for key, st in parts.items():
+        if key != "controller_step":
+            lines.append(row(key, st))
+    return "\n".join(lines)
