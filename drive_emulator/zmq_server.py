@@ -16,6 +16,7 @@ lockstep_watchdog_timeout_s (1 s), long enough that a busy 2-core CI machine doe
 from __future__ import annotations
 
 import logging
+import select
 import time
 
 import numpy as np
@@ -167,6 +168,7 @@ class ZmqServer:
         """Serve until stop() or SIGINT/SIGTERM (see install_signal_handlers)."""
         poller = zmq.Poller()
         poller.register(self.socket, zmq.POLLIN)
+        self._fd = self.socket.getsockopt(zmq.FD)
         period_ns = int(round(self.emulator.period_s * 1e9))
         deadline_ns = time.monotonic_ns() + period_ns
         while not self.stop_requested:
@@ -178,12 +180,13 @@ class ZmqServer:
             now_ns = time.monotonic_ns()
             remaining_ns = deadline_ns - now_ns
             if remaining_ns > 0:
-                # zmq polls in whole milliseconds: poll coarse, then finish with short sleeps.
-                timeout_ms = remaining_ns // 1_000_000 - 1
-                if poller.poll(timeout_ms if timeout_ms > 0 else 0):
+                # Wait for a request or the next tick, whichever comes first, with µs resolution:
+                # select() on the socket's descriptor. ZMQ_FD only signals that the socket's events
+                # changed, so EVENTS is checked before every wait and the queue drained after it.
+                if self.socket.getsockopt(zmq.EVENTS) & zmq.POLLIN:
                     self._serve_pending()
-                elif timeout_ms <= 0:
-                    time.sleep(min(remaining_ns, 50_000) / 1e9)
+                else:
+                    select.select([self._fd], [], [], remaining_ns / 1e9)
                 continue
             missed = (-remaining_ns) // period_ns  # whole periods already over: skipped, not caught up
             self.skipped_ticks += missed

@@ -50,6 +50,12 @@ def cmd_emulate(args) -> int:
 
     server = ZmqServer(emulator, args.endpoint, clock=args.clock)
     server.install_signal_handlers()
+    if args.clock == "realtime":
+        from hil.rt import format_settings, prepare_realtime
+
+        # The plant's own 1 kHz clock: no collection in its loop, fine sleeps, optional SCHED_FIFO.
+        settings = prepare_realtime(priority=args.rt_priority, timer_slack_ns=1)
+        print(format_settings(settings), file=sys.stderr, flush=True)
     print(f"hil emulate: {emulator.n_drives} drives ({names}) on {args.endpoint}, clock {args.clock}, "
           f"payload {config.payload.mass_kg} kg; Ctrl-C to stop", flush=True)
     try:
@@ -284,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     emulate.add_argument("--transport", choices=("zmq", "ethercat"), default="zmq")
     emulate.add_argument("--ifname", help="network interface for --transport ethercat")
     emulate.add_argument("--rt-priority", type=int, metavar="N",
-                         help="SCHED_FIFO priority for the EtherCAT server loop (root)")
+                         help="SCHED_FIFO priority for the server loop with --clock realtime or "
+                              "--transport ethercat (root)")
     emulate.set_defaults(func=cmd_emulate)
 
     run = sub.add_parser(

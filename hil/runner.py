@@ -238,7 +238,8 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
                 "scenario": str(scenario.path), "period_s": period_s,
                 "curve_start_index": reference.curve_start_index,
                 "curve_end_index": getattr(reference, "curve_end_index", -1),
-                "joints": scenario.joint_names}
+                "joints": scenario.joint_names,
+                "clock": clock or scenario.section("cycle").get("clock", "lockstep")}
     session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"], transport, ifname, clock)
     with session:
         # The writer process starts before the drives are enabled: its start-up takes longer than
