@@ -302,9 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--controller", choices=("idc", "idc_ndo", "ppc_stdo"), default="ppc_stdo")
     run.add_argument("--payload", type=float, metavar="KG",
                      help="payload on the flange, hidden from the controller (default: the first case)")
-    run.add_argument("--model", choices=("auto", "identified", "urdf"), default="auto",
+    run.add_argument("--model", choices=("auto", "identified", "urdf"),
                      help="controller model: identified (from hil identify), urdf (nominal), or auto: "
-                          "identified when the model file exists (default)")
+                          "identified when the model file exists (default: [experiment].model)")
     run.add_argument("--log", type=Path, help="cycle log path (default logs/<controller>-<payload>-<time>.cyclelog)")
     run.add_argument("--json", action="store_true", help="print one JSON object")
     run.add_argument("--transport", choices=("zmq", "ethercat"),
@@ -324,7 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run IDC, IDC+NDO and PPC+STDO under each payload of [experiment].payloads_kg "
                     "(hidden from the controllers) and print Table 2's layout with improvements.")
     compare.add_argument("config", nargs="?", help=f"scenario TOML (default {DEFAULT_CONFIG.name})")
-    compare.add_argument("--model", choices=("auto", "identified", "urdf"), default="auto")
+    compare.add_argument("--model", choices=("auto", "identified", "urdf"),
+                         help="as for hil run (default: [experiment].model)")
     compare.add_argument("--log-dir", type=Path, default=Path("logs"), help="where the cycle logs go")
     compare.add_argument("--json", action="store_true",
                          help='print {"cases": [{"payload_kg", "controller", "rmse_deg", ...}]}')

@@ -13,7 +13,7 @@ from hil.runner import RunResult, run_experiment
 LABELS = {"idc": "IDC", "idc_ndo": "IDC+NDO", "ppc_stdo": "PPC+STDO"}
 
 
-def run_comparison(scenario: Scenario, model_source: str = "auto", log_dir: Path = Path("logs"),
+def run_comparison(scenario: Scenario, model_source: str | None = None, log_dir: Path = Path("logs"),
                    progress=None) -> list[RunResult]:
     experiment = scenario.section("experiment")
     payloads = experiment.get("payloads_kg", [0.25, 3.2])

@@ -93,18 +93,21 @@ class EmulatorProcess:
         return self.process.returncode
 
 
-def load_model(scenario: Scenario, source: str) -> tuple[RigidBodyModel, str]:
-    """The controller's model: identified (if its file exists) or nominal from the URDF."""
+def load_model(scenario: Scenario, source: str | None = None) -> tuple[RigidBodyModel, str]:
+    """The controller's model. source (default: [experiment].model, "auto"): "identified" (the model
+    file, which must exist), "urdf" (nominal: URDF inertias, no armature, no friction), or "auto"
+    (identified when the file exists, else nominal)."""
     experiment = scenario.section("experiment")
+    source = source or experiment.get("model", "auto")
     model_file = scenario.resolve(experiment.get("model_file", "identified.json"))
     if source not in ("identified", "urdf", "auto"):
         raise ConfigError(f"model = {source!r}; expected identified, urdf or auto")
-    if source in ("identified", "auto") and model_file.exists():
+    if source == "identified" and not model_file.exists():
+        raise ConfigError(f"model identified: {model_file} does not exist; run hil identify first")
+    if source != "urdf" and model_file.exists():
         from controller.model_file import load_model_file
 
         return load_model_file(model_file, scenario.urdf_path), f"identified ({model_file.name})"
-    if source == "identified" and experiment.get("model", "identified") != "identified":
-        raise ConfigError(f"--model identified: {model_file} does not exist; run hil identify first")
     return RigidBodyModel.from_urdf(scenario.urdf_path), "urdf (nominal)"
 
 
@@ -214,7 +217,7 @@ class DriveSession:
                 self.notes.append(f"emulator exited with {code}")
 
 
-def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model_source: str = "auto",
+def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model_source: str | None = None,
                    log_path: Path | None = None, reference: Reference | None = None,
                    progress=None, payload_com_m=None, transport: str | None = None,
                    ifname: str | None = None, clock: str | None = None) -> RunResult:

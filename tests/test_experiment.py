@@ -100,3 +100,14 @@ def test_bad_gain_is_refused_naming_key_and_value(tmp_path):
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 2
     assert "controllers.ppc_stdo.tp_s" in out.stderr and "-0.02" in out.stderr
+
+
+def test_missing_identified_model_is_an_error_only_when_asked_for(tmp_path):
+    from hil.runner import load_model
+
+    scenario = load_scenario()
+    scenario.raw["experiment"]["model_file"] = str(tmp_path / "none.json")
+    with pytest.raises(ValueError, match="run hil identify first"):
+        load_model(scenario, "identified")
+    assert load_model(scenario, "auto")[1] == "urdf (nominal)"
+    assert load_model(load_scenario(), None)[1].startswith("identified")
