@@ -241,14 +241,13 @@ def realtime_run(scenario: Scenario, seconds: float, controller: str = "ppc_stdo
             with session:
                 with CycleLogWriter(path, session.n, _metadata(scenario, controller, payload_kg, reference,
                                                                "realtime", "bench")) as writer:
-                    session.enable(model.gravity)
                     if cyclictest:
                         root = os.geteuid() == 0
                         ct = Cyclictest(seconds, int(round(scenario.period_s * 1e6)),
                                         priority=opts.priority if root else None,
                                         mlock=opts.lock_memory and root)
                     stats = track(session, law, reference, writer, progress, clock="realtime",
-                                  cycles=cycles, options=opts)
+                                  cycles=cycles, options=opts, enable=lambda: session.enable(model.gravity))
             ct_result = ct.result(timeout_s=seconds + 30) if ct is not None else None
         finally:
             if ct is not None and ct.process is not None and ct.process.poll() is None:

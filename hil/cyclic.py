@@ -30,6 +30,17 @@ One cycle, the same order in both clocks (so lockstep results do not depend on t
     overrun = lateness_ns + cycle_ns > period (the work ended after the next deadline)
     skipped = grid ticks skipped before this cycle's deadline (by the previous cycle's lateness)
 
+Pipelined real time (``[cycle].pipelined``, default true; the link must offer send/receive): as a
+TwinCAT task or a SOEM loop that sends at the start of the cycle, a cycle reads the inputs that
+answer the PREVIOUS cycle's outputs (they arrived while the loop slept), computes, and only sends:
+
+    read:    link.receive() (already there) → SI           read_ns
+    compute                                                compute_ns
+    write:   link.send(outputs)                            write_ns
+
+so the round trip is no longer part of the cycle's work. The price is one more cycle between a
+torque and its measured effect; run_experiment adds it to the observers' command_delay_cycles.
+
 Counters: :class:`LoopStats` (returned). Live status and warnings go to the ``progress`` object if
 it has ``status(text)`` / ``note(text)`` / ``warn(text)`` methods (see :class:`StatusLine`), else to
 the ``hil.cyclic`` logger; overrun warnings are rate-limited to one a second.
@@ -67,7 +78,8 @@ class RealtimeOptions:
     default 100), ``rt_priority`` (SCHED_FIFO priority of the loop and its ZeroMQ I/O thread,
     1-99, 0 = off; default 80), ``emulator_rt_priority`` (the same for the emulator process hil
     started; default rt_priority − 1), ``cpus`` (CPU affinity list; default none), ``lock_memory`` (mlockall; default true), ``dma_latency`` (hold
-    /dev/cpu_dma_latency at 0; default true). Settings needing privileges are tried and reported
+    /dev/cpu_dma_latency at 0; default true), ``pipelined`` (default true: see the module doc).
+    Settings needing privileges are tried and reported
     (applied or not, and why); none is an error.
     """
 
@@ -78,6 +90,7 @@ class RealtimeOptions:
     dma_latency: bool = True
     timer_slack_ns: int | None = 1
     emulator_priority: int | None = None   # default: priority − 1
+    pipelined: bool = True
 
     @classmethod
     def from_table(cls, table: dict) -> "RealtimeOptions":
@@ -103,7 +116,8 @@ class RealtimeOptions:
                     or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in v)):
                 raise ValueError(f"cycle.cpus = {v!r} must be a non-empty list of CPU numbers")
             opts.cpus = list(v)
-        for key, attr in (("lock_memory", "lock_memory"), ("dma_latency", "dma_latency")):
+        for key, attr in (("lock_memory", "lock_memory"), ("dma_latency", "dma_latency"),
+                          ("pipelined", "pipelined")):
             if key in table:
                 if not isinstance(table[key], bool):
                     raise ValueError(f"cycle.{key} = {table[key]!r} must be true or false")
@@ -405,6 +419,12 @@ def _prepare(session, law, reference, opts: RealtimeOptions, period_s: float):
     return settings, undo
 
 
+def pipelined_link(session, options: "RealtimeOptions | None" = None) -> bool:
+    """Whether a real-time loop on this session runs pipelined (option on, link able to)."""
+    opts = options if options is not None else RealtimeOptions.from_table(session.scenario.section("cycle"))
+    return opts.pipelined and hasattr(session.link, "send") and hasattr(session.link, "receive")
+
+
 def hold_dma_latency() -> int | None:
     """Open /dev/cpu_dma_latency and request 0 µs (CPUs stay out of deep idle states while the fd
     is open). Returns the fd, or None when not permitted / not present. In lockstep this alone makes
@@ -430,13 +450,16 @@ def format_rt_settings(settings) -> str:
 # ------------------------------------------------------------------------------- the loop
 def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
           clock: str | None = None, cycles: int | None = None,
-          options: RealtimeOptions | None = None) -> LoopStats:
+          options: RealtimeOptions | None = None, enable=None) -> LoopStats:
     """The cyclic loop: measure, compute, send, log — one reference sample per cycle.
 
     Runs from the drives' first Operation-enabled cycle; fails with DriveFault if a drive leaves
     Operation enabled. ``cycles``: grid ticks to run (default: the reference's length; beyond its
     end the reference holds its last sample). ``options``: real-time set-up (default from the
-    scenario's ``[cycle]`` table). See the module docstring for the timing fields.
+    scenario's ``[cycle]`` table). ``enable``: called once the process is set up, right before the
+    first cycle (e.g. the CiA-402 enable sequence): in real time the brakes must not open before
+    the loop can hold the arm (mlockall and warm-up take ~0.3 s, while the plant runs on). See the
+    module docstring for the timing fields.
     """
     mode = session_clock(session, clock)
     scaling, link, rx = session.scaling, session.link, session.rx
@@ -491,10 +514,14 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
             wait = clk.wait
         elif session.scenario.section("cycle").get("lockstep_dma_latency", True):
             dma_fd = hold_dma_latency()
+        if enable is not None:
+            enable()
         status_ok = b""   # statuswords last checked to be Operation enabled
         tx = session.tx   # the keep-alive may have exchanged meanwhile
         law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
         started = now()
+        pipelined = realtime and pipelined_link(session, options)
+        pending = False   # a send() whose answer is still to be received
         if realtime:
             clk.start()
         while k < steps:
@@ -512,6 +539,9 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
                 t0 = now()
                 late = skipped = 0
             # read
+            if pending:
+                tx = link.receive()
+                pending = False
             q = divide(tx["position"], counts_per_rad)
             qd = divide(tx["velocity"], counts_per_rad)
             q_d, qd_d, qdd_d = sample(k)
@@ -530,8 +560,13 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
                 applied(multiply(permille, nm_per_permille))  # the torque the drive is sent
             rx["target_torque"] = permille
             t2 = now()
-            # write (and bring back the next inputs)
-            tx_new = link.exchange(rx)
+            # write (and, not pipelined, bring back the next inputs)
+            if pipelined:
+                link.send(rx)
+                pending = True
+                tx_new = tx   # the inputs this cycle used
+            else:
+                tx_new = link.exchange(rx)
             t3 = now()
             # log
             f_t[...] = k * period_s
@@ -604,6 +639,11 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
                 progress(min(k / steps, 1.0))
     finally:
         stats.wall_s = (now() - started) / 1e9
+        if pending:
+            try:
+                tx = link.receive()
+            except Exception:  # noqa: BLE001 - already leaving; the session's exit handles the link
+                pass
         session.tx = tx
         if undo is not None:
             undo()

@@ -75,8 +75,8 @@ def collect(scenario: Scenario, reference: Reference, law, log_path: Path, progr
     session = DriveSession(scenario, 0.0, None, scenario.section("trajectory")["home_q_rad"])
     with session:
         with CycleLogWriter(log_path, session.n, {"purpose": "identification"}) as writer:
-            session.enable(law.model.gravity)
-            track(session, law, reference, writer, progress)
+            track(session, law, reference, writer, progress,
+                  enable=lambda: session.enable(law.model.gravity))
         scaling = session.scaling
     log = read_cycle_log(log_path)
     start = reference.curve_start_index

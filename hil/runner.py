@@ -228,7 +228,10 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
     if reference is None:
         reference = build_reference(scenario.urdf_path, scenario.flange_frame, trajectory, period_s)
     model, model_name = load_model(scenario, model_source)
-    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
+    cycle_table = scenario.section("cycle")
+    delay = int(cycle_table.get("command_delay_cycles", 2))
+    if (clock or cycle_table.get("clock", "lockstep")) == "realtime" and cycle_table.get("pipelined", True):
+        delay += 1  # a pipelined cycle reads the inputs of the previous frame (hil/cyclic.py)
     law = make_law(controller, model, period_s, scenario.controller_gains(controller),
                    input_delay_steps=delay)
     com = payload_com_m if payload_com_m is not None else experiment.get("payload_com_m")
@@ -248,8 +251,7 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
         # The writer process starts before the drives are enabled: its start-up takes longer than
         # the emulator's 100 ms communication watchdog.
         with CycleLogWriter(log_path, session.n, metadata) as writer:
-            session.enable(model.gravity)
-            track(session, law, reference, writer, progress)
+            track(session, law, reference, writer, progress, enable=lambda: session.enable(model.gravity))
             dropped = writer.dropped
 
     from hil.cyclelog import read_cycle_log

@@ -303,12 +303,20 @@ class EthercatLink:
             s.output = raw[i * RX_SIZE:(i + 1) * RX_SIZE]
 
     def exchange(self, rx: np.ndarray) -> np.ndarray:
+        self.send(rx)
+        return self.receive()
+
+    def send(self, rx: np.ndarray) -> None:
+        """The first half of a cycle: outputs into the process image, the LRW frame out."""
         if self.master is None:
             raise LinkError("link is not open: call open() first")
         if rx.shape != (self.n_drives,):
             raise ValueError(f"rx must be {self.n_drives} RxPDO records, got shape {rx.shape}")
         self._write_outputs(rx)
         self.master.send_processdata(release_gil=self.release_gil)
+
+    def receive(self) -> np.ndarray:
+        """The frame back, with a working-counter check; the drives' inputs."""
         wkc = self.master.receive_processdata(self.receive_timeout_us, release_gil=self.release_gil)
         self.cycles += 1
         if wkc != self.expected_wkc:

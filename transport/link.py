@@ -25,5 +25,11 @@ class Link(Protocol):
     def exchange(self, rx: np.ndarray) -> np.ndarray:
         """One cycle: send n RxPDO records, return n TxPDO records; raises LinkError."""
 
+    def send(self, rx: np.ndarray) -> None:
+        """exchange() in two halves, for a pipelined cycle: send the outputs now ..."""
+
+    def receive(self) -> np.ndarray:
+        """... and take the inputs that answer them later (at the start of the next cycle)."""
+
     def close(self) -> None:
         """Leave the bus in a safe state (EtherCAT: INIT) and release it."""

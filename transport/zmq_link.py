@@ -41,17 +41,23 @@ class ZmqLink:
         self.cycle = 0
 
     def _request(self, message: dict, matches) -> dict:
+        self._send(message)
+        return self._reply(message["type"], matches)
+
+    def _send(self, message: dict) -> None:
         if self.socket is None:
             raise LinkError("link is not open: call open() first")
         self.socket.send(messages.pack(message))
+
+    def _reply(self, kind: str, matches) -> dict:
         remaining_ms = self.timeout_ms
         while True:
             if not self.socket.poll(remaining_ms):
-                raise LinkError(f"{self.endpoint}: no answer to {message['type']} within "
+                raise LinkError(f"{self.endpoint}: no answer to {kind} within "
                                 f"{self.timeout_ms} ms; is the emulator running (hil emulate)?")
             reply = messages.unpack(self.socket.recv())
             if reply.get("type") == "error":
-                raise LinkError(f"{self.endpoint}: emulator refused {message['type']}: {reply.get('error')}")
+                raise LinkError(f"{self.endpoint}: emulator refused {kind}: {reply.get('error')}")
             if matches(reply):
                 return reply
             self.stale_replies += 1  # an answer to an earlier request that had timed out
@@ -73,10 +79,18 @@ class ZmqLink:
         self._sdo({"type": "sdo_write", "drive": drive, "index": index, "sub": subindex, "value": int(value)})
 
     def exchange(self, rx: np.ndarray) -> np.ndarray:
+        self.send(rx)
+        return self.receive()
+
+    def send(self, rx: np.ndarray) -> None:
+        """The first half of a cycle: send the outputs; receive() returns the answer."""
         self.cycle += 1
+        self._send({"type": "pdo", "cycle": self.cycle, "rx": rx.tobytes()})
+
+    def receive(self) -> np.ndarray:
+        """The inputs answering the last send() (replies to earlier cycles are dropped)."""
         cycle = self.cycle
-        reply = self._request({"type": "pdo", "cycle": cycle, "rx": rx.tobytes()},
-                              lambda r: r.get("type") == "pdo" and r.get("cycle") == cycle)
+        reply = self._reply("pdo", lambda r: r.get("type") == "pdo" and r.get("cycle") == cycle)
         try:
             return pdo.parse_image(reply["tx"], pdo.TXPDO, self.n_drives)
         except (KeyError, ValueError) as error:
