@@ -107,8 +107,10 @@ def cmd_run(args) -> int:
                           "rmse_deg": result.rmse_deg, "mean_abs_deg": result.mean_abs_deg,
                           "max_abs_deg": result.max_abs_deg}))
         return 0
-    print(f"{result.controller}, payload {result.payload_kg:g} kg (hidden from the controller), "
-          f"model {result.model}: {result.cycles} cycles in {result.wall_s:.1f} s")
+    payload = ("payload: whatever is on the arm (EtherCAT)" if args.transport == "ethercat"
+               else f"payload {result.payload_kg:g} kg (hidden from the controller)")
+    print(f"{result.controller}, {payload}, model {result.model}: {result.cycles} cycles in "
+          f"{result.wall_s:.1f} s")
     print("tracking error over the curve (q_d − q):")
     print(_format_errors(result))
     print(f"log: {result.log_path}  (hil analyze {result.log_path})")

@@ -503,6 +503,7 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
     suppressed = 0
     k = 0          # grid tick = reference index
     n = 0          # cycles run
+    pending = False   # a send() whose answer is still to be received (pipelined real time)
     try:
         if realtime:
             opts = options if options is not None else RealtimeOptions.from_table(
@@ -521,7 +522,6 @@ def track(session, law, reference, writer: CycleLogWriter, progress=None, *,
         law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
         started = now()
         pipelined = realtime and pipelined_link(session, options)
-        pending = False   # a send() whose answer is still to be received
         if realtime:
             clk.start()
         while k < steps:

@@ -72,9 +72,9 @@ def excitation_reference(excitation: FourierExcitation, home_q, trajectory_table
 
 def collect(scenario: Scenario, reference: Reference, law, log_path: Path, progress=None) -> MeasuredSamples:
     """One data run on the drives (no payload); the measurements a real drive would give."""
-    session = DriveSession(scenario, 0.0, None, scenario.section("trajectory")["home_q_rad"])
-    with session:
-        with CycleLogWriter(log_path, session.n, {"purpose": "identification"}) as writer:
+    with CycleLogWriter(log_path, len(scenario.joint_names), {"purpose": "identification"}) as writer:
+        session = DriveSession(scenario, 0.0, None, scenario.section("trajectory")["home_q_rad"])
+        with session:
             track(session, law, reference, writer, progress,
                   enable=lambda: session.enable(law.model.gravity))
         scaling = session.scaling

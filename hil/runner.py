@@ -246,13 +246,13 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
                 "curve_end_index": getattr(reference, "curve_end_index", -1),
                 "joints": scenario.joint_names,
                 "clock": clock or scenario.section("cycle").get("clock", "lockstep")}
-    session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"], transport, ifname, clock)
-    with session:
-        # The writer process starts before the drives are enabled: its start-up takes longer than
-        # the emulator's 100 ms communication watchdog.
-        with CycleLogWriter(log_path, session.n, metadata) as writer:
+    # The writer process starts before the bus does: its start-up takes longer than a drive's
+    # 100 ms watchdog, which on EtherCAT runs from the first frame in OP.
+    with CycleLogWriter(log_path, len(scenario.joint_names), metadata) as writer:
+        session = DriveSession(scenario, payload_kg, com, trajectory["home_q_rad"], transport, ifname, clock)
+        with session:
             track(session, law, reference, writer, progress, enable=lambda: session.enable(model.gravity))
-            dropped = writer.dropped
+        dropped = writer.dropped
 
     from hil.cyclelog import read_cycle_log
 
