@@ -54,9 +54,12 @@ class RigidBodyModel:
         """The NOMINAL model: URDF inertias exactly as written, fixed base, zero armature, no friction.
 
         This is all the controller knows before identification; the drives' friction, rotor
-        inertia and the payload are not in it.
+        inertia and the payload are not in it. Loaded through hil.urdf like the emulator's plant:
+        the link inertias are checked, massless links carry no inertia.
         """
-        model = pin.buildModelFromUrdf(str(urdf_path))
+        from hil.urdf import build_pinocchio_model
+
+        model = build_pinocchio_model(urdf_path)
         model.armature[:] = 0.0
         return cls(model, FrictionModel.zeros(model.nv))
 

@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from hil.urdf import build_pinocchio_model
+
 from .friction import FrictionModel
 from .identification import (
     FRICTION_FIELDS,
@@ -73,7 +75,7 @@ def save_model_file(path: str | os.PathLike, result: IdentificationResult, urdf_
     urdf_path = Path(urdf_path)
     if not urdf_path.is_file():
         raise FileNotFoundError(f"URDF {urdf_path} not found")
-    pm = pin.buildModelFromUrdf(str(urdf_path))
+    pm = build_pinocchio_model(urdf_path)
     if joint_names(pm) != result.joint_names:
         raise ValueError(f"URDF {urdf_path} has joints {joint_names(pm)}, the result {result.joint_names}")
     rel = os.path.relpath(urdf_path.resolve(), path.resolve().parent)
@@ -170,7 +172,7 @@ def load_model_file(path: str | os.PathLike, urdf_path: str | os.PathLike | None
     if digest != doc["urdf"]["sha256"]:
         raise _err(path, f"urdf.sha256 is {doc['urdf']['sha256']!r} but {up} hashes to {digest!r}: "
                          "the model was identified on a different URDF")
-    pm = pin.buildModelFromUrdf(str(up))
+    pm = build_pinocchio_model(up)
     n = pm.nv
     jn = joint_names(pm)
     if doc["joints"] != jn:

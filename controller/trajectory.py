@@ -47,11 +47,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, Trajectory
+
+from hil.urdf import build_pinocchio_model
 
 #: Threshold on the smallest singular value of the 6x6 flange Jacobian (mixed units: the columns
 #: are [m/rad; rad/rad]). arm6 at home has 0.19; below 0.02 the joint rates needed for a few cm/s
@@ -361,7 +362,7 @@ def build_reference(urdf_path, flange_frame: str, table: dict, period_s: float) 
     h = float(period_s)
     if not (h > 0.0 and math.isfinite(h)):
         raise ValueError(f"control period must be positive, got {period_s!r}")
-    model = pin.buildModelFromUrdf(str(Path(urdf_path)))
+    model = build_pinocchio_model(urdf_path)
     n = model.nq
     if model.nv != n:
         raise ValueError("only arms with nq == nv (revolute/prismatic joints) are supported")

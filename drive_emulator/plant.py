@@ -28,7 +28,7 @@ import numpy as np
 import pinocchio as pin
 import pybullet as p
 
-from hil.urdf import build_pinocchio_model, movable_joints, sanitized_urdf
+from hil.urdf import movable_joints, sanitized_urdf
 
 
 @dataclass

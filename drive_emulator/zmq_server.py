@@ -19,7 +19,6 @@ import logging
 import select
 import time
 
-import numpy as np
 import zmq
 
 from transport import messages, pdo

@@ -38,9 +38,9 @@ from controller.trajectory import build_reference
 from hil.config import Scenario
 from hil.cyclelog import CycleLogWriter, read_cycle_log
 from hil.cyclic import RealtimeOptions, track
-from hil.runner import DriveSession, enable_drives, load_model, read_scaling
+from hil.runner import DriveSession, load_model, scenario_law, start_cyclic
 from hil.stats import timing_summary
-from transport import cia402, pdo
+from transport import pdo
 
 CYCLICTEST = "cyclictest"
 HIST_MAX_US = 20_000
@@ -108,18 +108,10 @@ class InProcessSession:
         self.link = InProcessLink(self.emulator)
 
     def __enter__(self) -> "InProcessSession":
-        for d in range(self.n):
-            self.link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
-        self.scaling = read_scaling(self.link)
-        self.rx = pdo.rx_image(self.n)
-        self.rx["mode"] = cia402.MODE_CST
-        self.tx = self.link.exchange(self.rx)
+        self.scaling, self.rx, self.tx = start_cyclic(self.link, self.n)
         return self
 
-    def enable(self, hold_torque_nm) -> None:
-        def hold(tx):
-            return self.scaling.torque_to_permille(hold_torque_nm(self.scaling.counts_to_position(tx["position"])))
-        self.tx = enable_drives(self.link, self.rx, self.tx, hold)
+    enable = DriveSession.enable  # the same enable sequence, on the in-process link
 
     def __exit__(self, *exc) -> None:
         self.emulator.close()
@@ -228,9 +220,7 @@ def realtime_run(scenario: Scenario, seconds: float, controller: str = "ppc_stdo
     opts = options if options is not None else RealtimeOptions.from_table(scenario.section("cycle"))
     reference = long_reference(scenario, seconds)
     model, _ = load_model(scenario, "auto")
-    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
-    law = make_law(controller, model, scenario.period_s, scenario.controller_gains(controller),
-                   input_delay_steps=delay)
+    law = scenario_law(scenario, controller, model, clock="realtime")
     cycles = int(round(seconds / scenario.period_s))
     ct = None
     with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
@@ -286,9 +276,7 @@ def lockstep_speed(scenario: Scenario, transport: str, seconds_sim: float = 5.0,
     if reference is None:
         reference = long_reference(scenario, seconds_sim)
     model, _ = load_model(scenario, "auto")
-    delay = int(scenario.section("cycle").get("command_delay_cycles", 2))
-    law = make_law(controller, model, scenario.period_s, scenario.controller_gains(controller),
-                   input_delay_steps=delay)
+    law = scenario_law(scenario, controller, model, clock="lockstep")
     cycles = int(round(seconds_sim / scenario.period_s))
     if transport == "inprocess":
         session = InProcessSession(scenario, payload_kg, experiment.get("payload_com_m"))

@@ -120,7 +120,6 @@ def cmd_run(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from controller.trajectory import build_reference
     from hil.compare import format_table, run_comparison
 
     scenario = load_scenario(args.config)

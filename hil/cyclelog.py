@@ -80,7 +80,6 @@ import subprocess
 import sys
 import time
 from multiprocessing import shared_memory
-from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import msgpack

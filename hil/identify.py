@@ -94,7 +94,6 @@ def run_identification(scenario: Scenario, out: Path, log_dir: Path = Path("logs
     if not table:
         raise ConfigError(f"{scenario.path}: no [identification] table")
     nominal = RigidBodyModel.from_urdf(scenario.urdf_path)
-    n = nominal.n
     limits = ExcitationLimits.from_pin_model(
         nominal.pin_model, np.asarray(table.get("max_acceleration_rad_s2", 3.0), float),
         position_margin_rad=float(table.get("position_margin_rad", 0.25)),

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.cia402_master import SHUTDOWN, EnableSequence, check_enabled
+from controller.cia402_master import SHUTDOWN, EnableSequence
 from controller.laws import make_law
 from controller.model import RigidBodyModel
 from controller.trajectory import Reference, build_reference
@@ -111,6 +111,26 @@ def load_model(scenario: Scenario, source: str | None = None) -> tuple[RigidBody
     return RigidBodyModel.from_urdf(scenario.urdf_path), "urdf (nominal)"
 
 
+def scenario_law(scenario: Scenario, controller: str, model: RigidBodyModel, clock: str | None = None):
+    """The law with the scenario's gains, its observer paired with the loop's command delay."""
+    cycle_table = scenario.section("cycle")
+    delay = int(cycle_table.get("command_delay_cycles", 2))
+    if (clock or cycle_table.get("clock", "lockstep")) == "realtime" and cycle_table.get("pipelined", True):
+        delay += 1  # a pipelined cycle reads the inputs of the previous frame (hil/cyclic.py)
+    return make_law(controller, model, scenario.period_s, scenario.controller_gains(controller),
+                    input_delay_steps=delay)
+
+
+def start_cyclic(link, n: int) -> tuple[DriveScaling, np.ndarray, np.ndarray]:
+    """CST on every drive, scaling from their parameters, a first exchange: (scaling, rx, tx)."""
+    for d in range(n):
+        link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
+    scaling = read_scaling(link)
+    rx = pdo.rx_image(n)
+    rx["mode"] = cia402.MODE_CST
+    return scaling, rx, link.exchange(rx)
+
+
 def read_scaling(link) -> DriveScaling:
     """Drive units from what each drive reports: 0x6076, 0x6072, 0x608F, 0x6091."""
     rated, gear, counts, max_torque = [], [], [], []
@@ -182,12 +202,7 @@ class DriveSession:
             if self.link.n_drives != self.n:
                 raise LinkError(f"the emulator has {self.link.n_drives} drives, the scenario's arm "
                                 f"{self.n} joints")
-            for d in range(self.n):
-                self.link.write_parameter(d, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
-            self.scaling = read_scaling(self.link)
-            self.rx = pdo.rx_image(self.n)
-            self.rx["mode"] = cia402.MODE_CST
-            self.tx = self.link.exchange(self.rx)
+            self.scaling, self.rx, self.tx = start_cyclic(self.link, self.n)
         except BaseException:
             self._close()
             raise
@@ -228,12 +243,7 @@ def run_experiment(scenario: Scenario, controller: str, payload_kg: float, model
     if reference is None:
         reference = build_reference(scenario.urdf_path, scenario.flange_frame, trajectory, period_s)
     model, model_name = load_model(scenario, model_source)
-    cycle_table = scenario.section("cycle")
-    delay = int(cycle_table.get("command_delay_cycles", 2))
-    if (clock or cycle_table.get("clock", "lockstep")) == "realtime" and cycle_table.get("pipelined", True):
-        delay += 1  # a pipelined cycle reads the inputs of the previous frame (hil/cyclic.py)
-    law = make_law(controller, model, period_s, scenario.controller_gains(controller),
-                   input_delay_steps=delay)
+    law = scenario_law(scenario, controller, model, clock)
     com = payload_com_m if payload_com_m is not None else experiment.get("payload_com_m")
     if log_path is None:
         log_dir = Path(experiment.get("log_dir", "logs"))

@@ -111,3 +111,16 @@ def test_missing_identified_model_is_an_error_only_when_asked_for(tmp_path):
         load_model(scenario, "identified")
     assert load_model(scenario, "auto")[1] == "urdf (nominal)"
     assert load_model(load_scenario(), None)[1].startswith("identified")
+
+
+def test_observer_pairing_follows_the_loop_delay():
+    """A pipelined real-time cycle reads the previous frame: one more cycle between torque and effect."""
+    from controller.model import RigidBodyModel
+    from hil.runner import scenario_law
+
+    scenario = load_scenario()
+    model = RigidBodyModel.from_urdf(scenario.urdf_path)
+    assert scenario_law(scenario, "ppc_stdo", model, "lockstep").input_delay_steps == 2
+    assert scenario_law(scenario, "ppc_stdo", model, "realtime").input_delay_steps == 3
+    scenario.raw["cycle"]["pipelined"] = False
+    assert scenario_law(scenario, "ppc_stdo", model, "realtime").input_delay_steps == 2
