@@ -44,9 +44,17 @@ limits (joint name, value, limit).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import tempfile
 import time
+import zipfile
 from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -376,11 +384,92 @@ def _approach(q_home, q_target, table: dict, h: float, n: int):
 # ------------------------------------------------------------------------------------------------
 
 
+def reference_cache_dir() -> Path | None:
+    """Where computed references are kept: ``HIL_CACHE_DIR`` (empty: no cache), else
+    ``$XDG_CACHE_HOME/hil/references`` or ``~/.cache/hil/references``. Worth it: the IK of one lap
+    of the paper's curve takes 6-12 s here, longer than a lockstep run of it."""
+    chosen = os.environ.get("HIL_CACHE_DIR")
+    if chosen is not None:
+        return Path(chosen) if chosen else None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "hil" / "references"
+
+
+_REFERENCE_ARRAYS = ("t_s", "q_rad", "qd_rad_s", "qdd_rad_s2", "position_m")
+_REFERENCE_INTS = ("curve_start_index", "n_joints", "curve_end_index", "approach_end_index")
+
+
+def _reference_key(urdf_path, flange_frame: str, table: dict, period_s: float) -> str:
+    """Everything the reference depends on: the URDF's bytes, the inputs, this module's and the
+    URDF loader's source, and the versions of the libraries that compute it."""
+    from hilbase import urdf as urdf_module
+
+    digest = hashlib.sha256(b"hil reference v1\0")
+    for source in (Path(__file__), Path(urdf_module.__file__)):
+        digest.update(source.read_bytes())
+    try:
+        digest.update(Path(urdf_path).read_bytes())
+    except OSError:
+        digest.update(str(urdf_path).encode())
+    versions = [metadata.version(name) for name in ("numpy", "pin", "ruckig")]
+    inputs = [str(flange_frame), table, repr(float(period_s)), versions]
+    digest.update(json.dumps(inputs, sort_keys=True, default=repr).encode())
+    return digest.hexdigest()
+
+
+def _load_cached(path: Path) -> Reference | None:
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            fields: dict[str, Any] = {name: np.ascontiguousarray(stored[name]) for name in _REFERENCE_ARRAYS}
+            fields.update({name: int(stored[name]) for name in _REFERENCE_INTS})
+            fields["period_s"] = float(stored["period_s"])
+            info = json.loads(str(stored["info_json"]))
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None  # absent or unreadable (torn, older layout): computed again
+    for name in info.pop("_array_keys", []):
+        info[name] = np.asarray(info[name])
+    info["cache"] = "hit"
+    return Reference(info=info, **fields)
+
+
+def _store_cached(path: Path, reference: Reference) -> None:
+    info = dict(reference.info)
+    array_keys = [name for name, value in info.items() if isinstance(value, np.ndarray)]
+    info.update({name: info[name].tolist() for name in array_keys}, _array_keys=array_keys)
+    info.pop("cache", None)
+    fields = {name: getattr(reference, name) for name in _REFERENCE_ARRAYS + _REFERENCE_INTS}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as handle:
+            np.savez(handle, period_s=reference.period_s, info_json=json.dumps(info), **fields)
+        os.replace(handle.name, path)  # whole or not at all, also with concurrent sweep workers
+    except OSError:
+        pass  # a read-only or full cache directory costs time, not correctness
+
+
 def build_reference(urdf_path, flange_frame: str, table: dict, period_s: float) -> Reference:
     """Precompute the full reference (approach + settle + curve) at the control period.
 
-    ``table`` is the ``[trajectory]`` TOML table; ``period_s`` the control cycle (s).
+    ``table`` is the ``[trajectory]`` TOML table; ``period_s`` the control cycle (s). A reference
+    computed before from the same inputs and code is read back from the cache, bit for bit
+    (``info["cache"]`` says "hit", "miss" or "off").
     """
+    cache_dir = reference_cache_dir()
+    if cache_dir is None:
+        reference = _compute_reference(urdf_path, flange_frame, table, period_s)
+        reference.info["cache"] = "off"
+        return reference
+    path = cache_dir / f"{_reference_key(urdf_path, flange_frame, table, period_s)}.npz"
+    cached = _load_cached(path)
+    if cached is not None:
+        return cached
+    reference = _compute_reference(urdf_path, flange_frame, table, period_s)
+    _store_cached(path, reference)
+    reference.info["cache"] = "miss"
+    return reference
+
+
+def _compute_reference(urdf_path, flange_frame: str, table: dict, period_s: float) -> Reference:
     t_wall = time.perf_counter()
     h = float(period_s)
     if not (h > 0.0 and math.isfinite(h)):

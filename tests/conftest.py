@@ -16,6 +16,16 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
+# References computed by the IK are cached (controller/trajectory.py); the tests share one cache of
+# their own, removed at the end, never the user's.
+_REFERENCE_CACHE = tempfile.mkdtemp(prefix="hil-test-references-")
+os.environ["HIL_CACHE_DIR"] = _REFERENCE_CACHE
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_REFERENCE_CACHE, ignore_errors=True)
+
+
 # -- hypothesis profiles (tests/test_fuzz_*.py) ----------------------------------------------------
 # "ci" (the default): a seeded subset, the same examples on every run, so CI cannot flake on a new
 # random input. "fuzz" (`make fuzz`, HIL_HYPOTHESIS_PROFILE=fuzz): the full count (HIL_FUZZ_EXAMPLES,

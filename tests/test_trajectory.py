@@ -249,3 +249,27 @@ def test_bad_table_raises():
         build_reference(URDF, FLANGE, t, H)
     with pytest.raises(ValueError, match="ramp_s"):
         build_reference(URDF, FLANGE, _table(period_s=0.5, ramp_s=1.0), H)
+
+
+def test_a_cached_reference_is_the_computed_one_bit_for_bit(tmp_path, monkeypatch):
+    """The cache returns exactly what the IK computed; other inputs, a torn file or no cache
+    directory compute it again."""
+    monkeypatch.setenv("HIL_CACHE_DIR", str(tmp_path))
+    table, period_s = _table(), 0.004
+    computed = build_reference(URDF, FLANGE, table, period_s)
+    cached = build_reference(URDF, FLANGE, table, period_s)
+    assert (computed.info["cache"], cached.info["cache"]) == ("miss", "hit")
+    for name in ("t_s", "q_rad", "qd_rad_s", "qdd_rad_s2", "position_m"):
+        a, b = getattr(computed, name), getattr(cached, name)
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+    for name in ("curve_start_index", "curve_end_index", "approach_end_index", "n_joints", "period_s"):
+        assert getattr(computed, name) == getattr(cached, name), name
+    assert np.array_equal(computed.info["orientation"], cached.info["orientation"])
+
+    assert build_reference(URDF, FLANGE, _table(settle_s=0.25), period_s).info["cache"] == "miss"
+    for stored in tmp_path.glob("*.npz"):
+        stored.write_bytes(stored.read_bytes()[:1000])  # torn
+    again = build_reference(URDF, FLANGE, table, period_s)
+    assert again.info["cache"] == "miss" and again.q_rad.tobytes() == computed.q_rad.tobytes()
+    monkeypatch.setenv("HIL_CACHE_DIR", "")
+    assert build_reference(URDF, FLANGE, table, period_s).info["cache"] == "off"
