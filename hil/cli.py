@@ -252,6 +252,8 @@ def cmd_run(args) -> int:
                     "wall_s": result.wall_s,
                     "dropped_records": result.dropped_records,
                     "notes": result.notes,
+                    "dc_phase": result.dc_phase,
+                    "sync_errors": result.sync_errors,
                 }
             )
         )
@@ -267,6 +269,14 @@ def cmd_run(args) -> int:
     )
     print("tracking error over the curve (q_d − q):")
     print(_format_errors(result))
+    if result.dc_phase is not None:
+        from hil.cyclic import format_dc_phase
+
+        print(format_dc_phase(result.dc_phase))
+    if result.sync_errors:
+        from transport.ethercat_link import format_sync_errors
+
+        print(f"sync error counters 0x1C32:0B/0C/20: {format_sync_errors(result.sync_errors, every=True)}")
     print(f"log: {result.log_path}  (hil analyze {result.log_path})")
     if result.mcap_path is not None:
         print(f"mcap: {result.mcap_path}  (open it in Foxglove with configs/foxglove_layout.json)")

@@ -14,6 +14,8 @@ SynchronousClock do it):
   ticks are skipped and counted (``skipped``/``skipped_total``) and the clock waits for the first
   grid tick at or after ``now``. Missed ticks are never caught up in a burst.
 * ``lateness_ns = woke_ns - deadline_ns`` (cyclictest definition of latency).
+* ``adjust(ns)`` moves the grid (the pending deadline and every later one) by ``ns``: the input
+  through which :class:`DcPhaseServo` makes the loop follow an EtherCAT reference clock.
 
 No allocation per call beyond ints/one float for the sleep argument: ``wait()`` returns the same
 :class:`WakeInfo` object each time (overwritten in place; copy fields out if you need them later).
@@ -95,6 +97,11 @@ class DeadlineClock:
         """Deadline the next :meth:`wait` will target if no overrun happens."""
         return self._next
 
+    def adjust(self, correction_ns: int) -> None:
+        """Move the grid by ``correction_ns`` from the pending deadline on (a correction of the
+        loop's phase, e.g. :meth:`DcPhaseServo.update`'s)."""
+        self._next += int(correction_ns)
+
     def remaining_ns(self) -> int:
         """Time left until the pending deadline (negative = already late)."""
         return self._next - self._now()
@@ -131,3 +138,74 @@ class DeadlineClock:
         self._next = deadline + period
         self.ticks += 1
         return info
+
+
+class DcPhaseServo:
+    """Keeps the master's frames at a fixed phase of the EtherCAT SYNC0 grid, as SOEM's
+    ``ec_sync()`` does in test/linux/red_test/red_test.c and simple_test (SOEM 1.4).
+
+    SYNC0 fires at DC system times ``sync0_start_ns + k * cycle_ns`` (SOEM ethercatdc.c
+    ``ecx_dcsync0``: a whole multiple of the cycle plus the shift). The target: each frame passes the
+    reference clock ``lead_ns`` before a SYNC0 event. Input of :meth:`update`: the DC system time the
+    last frame brought back (SOEM ``ec_DCtime``, pysoem ``master.dc_time``: the reference clock's
+    0x0910 read by the frame's FRMW); output: the correction for :meth:`DeadlineClock.adjust`.
+
+    ``phase_error_ns`` = (frame's DC time) − (SYNC0 − lead), wrapped into [−cycle/2, cycle/2). The
+    first measurement steps the grid onto the target at once (always later, by less than a cycle,
+    so no tick is skipped for it); after that a PI: correction = −(kp·e + ki·Σe), each error
+    clamped to ±``clamp_ns`` (one frame held up by a stall does not throw the grid). SOEM's
+    ``ec_sync`` is the same loop with kp = 0.01 and a sign integrator (±1/20 ns a cycle); the
+    integral is what follows the drift between the host's clock and the reference clock.
+    """
+
+    __slots__ = (
+        "cycle_ns",
+        "sync0_start_ns",
+        "lead_ns",
+        "kp",
+        "ki",
+        "clamp_ns",
+        "integral_ns",
+        "locked",
+        "phase_error_ns",
+    )
+
+    def __init__(
+        self,
+        cycle_ns: int,
+        sync0_start_ns: int,
+        lead_ns: int,
+        kp: float = 0.1,
+        ki: float = 0.005,
+        clamp_ns: int | None = None,
+    ) -> None:
+        if cycle_ns <= 0:
+            raise ValueError(f"cycle_ns = {cycle_ns}: must be > 0")
+        if not 0 <= lead_ns < cycle_ns:
+            raise ValueError(f"lead_ns = {lead_ns}: must be in [0, cycle_ns = {cycle_ns})")
+        self.cycle_ns = int(cycle_ns)
+        self.sync0_start_ns = int(sync0_start_ns)
+        self.lead_ns = int(lead_ns)
+        self.kp, self.ki = float(kp), float(ki)
+        self.clamp_ns = int(clamp_ns) if clamp_ns is not None else self.cycle_ns // 10
+        self.integral_ns = 0.0
+        self.locked = False
+        self.phase_error_ns = 0
+
+    def phase_error(self, dc_time_ns: int) -> int:
+        """Where a frame seen at DC time ``dc_time_ns`` is against its target, ns (+ = late)."""
+        cycle = self.cycle_ns
+        error = (int(dc_time_ns) - self.sync0_start_ns + self.lead_ns) % cycle
+        return error - cycle if error >= cycle // 2 else error
+
+    def update(self, dc_time_ns: int) -> int:
+        """One frame's DC time in, the correction of the next deadline (ns) out."""
+        error = self.phase_error(dc_time_ns)
+        self.phase_error_ns = error
+        if not self.locked:
+            self.locked = True
+            return -error % self.cycle_ns  # step onto the target; later, never earlier
+        clamp = self.clamp_ns
+        error = -clamp if error < -clamp else clamp if error > clamp else error
+        self.integral_ns += self.ki * error
+        return -round(self.kp * error + self.integral_ns)

@@ -57,7 +57,7 @@ from typing import Protocol
 import numpy as np
 
 from controller.cia402_master import DISABLE_VOLTAGE, QUICK_STOP, check_enabled
-from hil.clock import DeadlineClock
+from hil.clock import DcPhaseServo, DeadlineClock
 from hil.config import CLOCKS, CycleOptions, Scenario
 from hil.console import as_console
 from hil.cyclelog import CycleLogWriter
@@ -114,10 +114,42 @@ class LoopStats:
     wall_s: float = 0.0
     settings: list = field(default_factory=list)  # hilbase.rt.RtSetting, realtime only
     stopped_by: str = ""  # why the loop ended early (the fault), "" when it ran to the end
+    dc_phase: dict | None = None  # EtherCAT SYNC0, real time: dc_phase_summary() of the frames
 
     @property
     def overrun_fraction(self) -> float:
         return self.overruns / self.cycles if self.cycles else 0.0
+
+
+def dc_phase_summary(phase_error_ns: np.ndarray, lead_ns: int, cycle_ns: int) -> dict:
+    """The frames' phase against the SYNC0 grid (hil/clock.py DcPhaseServo.phase_error_ns), the
+    first one, before the lock, left out: |error| p50/p99/max and the mean error, µs."""
+    from hil.stats import percentiles
+
+    errors = np.asarray(phase_error_ns[1:], dtype=np.float64) / 1e3
+    stats: dict = (
+        percentiles(np.abs(errors), (50, 99)) if errors.size else dict.fromkeys(("p50", "p99", "max"))
+    )
+    return {
+        "send_offset_us": lead_ns / 1e3,
+        "sync0_cycle_us": cycle_ns / 1e3,
+        "frames": int(errors.size),
+        "lock_step_us": float(phase_error_ns[0]) / 1e3 if len(phase_error_ns) else None,
+        "abs_p50_us": stats["p50"],
+        "abs_p99_us": stats["p99"],
+        "abs_max_us": stats["max"],
+        "mean_us": float(errors.mean()) if errors.size else None,
+    }
+
+
+def format_dc_phase(dc: dict) -> str:
+    if not dc["frames"]:
+        return "DC phase: no frame came back after the lock"
+    return (
+        f"DC phase (frame at the reference clock − (SYNC0 − {dc['send_offset_us']:g} µs)), "
+        f"{dc['frames']} frames: |error| p50 {dc['abs_p50_us']:.1f} µs, p99 {dc['abs_p99_us']:.1f} µs, "
+        f"max {dc['abs_max_us']:.1f} µs, mean {dc['mean_us']:+.1f} µs"
+    )
 
 
 class CycleMonitor:
@@ -285,6 +317,8 @@ def track(
             f"{stats.frames_missed}, max lateness {stats.max_lateness_ns / 1e3:.0f} µs, max cycle "
             f"{stats.max_cycle_ns / 1e3:.0f} µs"
         )
+        if stats.dc_phase is not None:
+            console.note(format_dc_phase(stats.dc_phase))
     if progress is not None:
         progress(1.0)
     return stats
@@ -309,6 +343,20 @@ class _Loop:
         self.clock = None
         if self.realtime:
             self.clock = DeadlineClock(int(round(self.period_s * 1e9)), spin_ns=int(opts.spin_us * 1000))
+        # EtherCAT with SYNC0, real time: the grid follows the reference clock (DcPhaseServo), each
+        # frame's phase error kept for the run's summary
+        self.dc: DcPhaseServo | None = None
+        sync0 = getattr(session.link, "dc_sync0", None) if self.realtime else None
+        if sync0 is not None:
+            start_ns, cycle_ns = sync0
+            if cycle_ns != int(round(self.period_s * 1e9)):
+                raise ConfigError(
+                    f"SYNC0 cycle {cycle_ns} ns (bus.sync0_cycle_ns) differs from the loop's period "
+                    f"{self.period_s * 1e9:.0f} ns: the loop cannot follow SYNC0"
+                )
+            self.dc = DcPhaseServo(cycle_ns, start_ns, session.link.dc_lead_ns)
+            self.dc_phase_ns = np.zeros(steps, dtype=np.int64)
+            self.dc_frames = 0
         faults = session.scenario.faults
         self.following_limit_deg = faults.max_following_error_deg
         self.following_limit_rad = float(np.deg2rad(faults.max_following_error_deg))
@@ -400,6 +448,8 @@ class _Loop:
                 try:
                     tx = link.receive()
                     self.missed = 0
+                    if self.dc is not None:
+                        self._follow_dc(link)
                 except FrameMissed as miss:
                     self._miss(miss)
             q = divide(tx["position"], counts_per_rad)
@@ -421,6 +471,8 @@ class _Loop:
                 try:
                     tx_new = link.exchange(rx)
                     self.missed = 0
+                    if self.dc is not None:
+                        self._follow_dc(link)
                 except FrameMissed as miss:
                     tx_new = tx
                     self._miss(miss)
@@ -448,6 +500,15 @@ class _Loop:
             if progress is not None and self.k % report_every == 0:
                 progress(min(self.k / steps, 1.0))
 
+    def _follow_dc(self, link) -> None:
+        """The frame that came back says where the loop is against SYNC0: correct the grid."""
+        dc = self.dc
+        assert dc is not None and self.clock is not None
+        self.clock.adjust(dc.update(link.dc_time_ns))
+        if self.dc_frames < len(self.dc_phase_ns):
+            self.dc_phase_ns[self.dc_frames] = dc.phase_error_ns
+            self.dc_frames += 1
+
     def finish(self) -> None:
         """Take a pending answer (so the session's inputs are the last ones), close the counters."""
         if self.pending:
@@ -457,6 +518,10 @@ class _Loop:
             except LinkError:
                 pass  # already leaving; the session's exit handles the link
         self.stats.ticks = self.k
+        if self.dc is not None:
+            self.stats.dc_phase = dc_phase_summary(
+                self.dc_phase_ns[: self.dc_frames], self.dc.lead_ns, self.dc.cycle_ns
+            )
         monitor = getattr(self, "monitor", None)
         if monitor is not None:
             monitor.finish()

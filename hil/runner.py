@@ -57,6 +57,8 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     live_url: str | None = None
     mcap_path: Path | None = None
+    dc_phase: dict | None = None  # EtherCAT SYNC0 in real time: hil.cyclic.dc_phase_summary
+    sync_errors: list = field(default_factory=list)  # per DC drive: 0x1C32:0B/0C/20 after the run
 
     @property
     def mean_rmse_deg(self) -> float:
@@ -560,7 +562,7 @@ def run_experiment(
             )
             try:
                 with session:
-                    track(
+                    stats = track(
                         session,
                         law,
                         reference,
@@ -572,6 +574,7 @@ def run_experiment(
             finally:
                 _note_loop_start(fault_log_path(log_path), session, clock or scenario.cycle.clock)
             dropped = writer.dropped
+        sync_errors = _note_sync_errors(session)
     finally:
         if live_server is not None:
             live_server.wait()  # it publishes up to the log's footer, then exits
@@ -598,7 +601,23 @@ def run_experiment(
         session.notes,
         live_server.url if live_server is not None else None,
         Path(mcap_path) if mcap_path is not None else None,
+        stats.dc_phase,
+        sync_errors,
     )
+
+
+def _note_sync_errors(session) -> list:
+    """The DC drives' sync error counters the link read before INIT; nonzero ones as a warning."""
+    items = list(getattr(session.link, "sync_errors", None) or [])
+    if items:
+        from transport.ethercat_link import format_sync_errors
+
+        counted = format_sync_errors(items)
+        if counted:
+            warning = f"sync errors (0x1C32:0B/0C/20): {counted}"
+            session.notes.append(warning)
+            print(f"hil run: warning: {warning}", file=sys.stderr)
+    return items
 
 
 def _start_live(log_path: Path, live: str | None, rate_hz: float | None):

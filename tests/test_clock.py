@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from hil.clock import DeadlineClock
+from hil.clock import DcPhaseServo, DeadlineClock
 from hilbase.rt import RtSetting, format_settings, prepare_realtime, restore
 
 P = 1_000_000  # 1 ms
@@ -167,6 +167,73 @@ def test_wake_info_is_reused_and_auto_start() -> None:
     b = clk.wait()
     assert a is b
     assert clk.ticks == 2
+
+
+def test_adjust_moves_the_grid() -> None:
+    ft, clk = make()
+    first = clk.start()
+    clk.adjust(-300)
+    assert clk.wait().deadline_ns == first - 300
+    assert clk.wait().deadline_ns == first - 300 + P  # the grid moved, not one deadline
+
+
+def _dc_run(drift_ppm: float, cycles: int, follow: bool, jitter_ns: int = 0, seed: int = 1) -> np.ndarray:
+    """The pipelined loop against a synthetic reference clock: wake at the deadline, take the DC
+    time the previous frame brought back, correct the clock, work, send. DC time = an arbitrary
+    epoch + host time scaled by (1 + drift) + a frame latency with jitter. Returns each frame's
+    phase error (ns)."""
+    rng = np.random.default_rng(seed)
+    ft, clk = make()
+    servo = DcPhaseServo(P, sync0_start_ns=123_456_789, lead_ns=400_000)
+    dc0 = 987_654_321_000
+
+    def dc_time(host_ns: int) -> int:
+        return dc0 + round(host_ns * (1 + drift_ppm * 1e-6)) + 30_000 + int(rng.integers(0, jitter_ns + 1))
+
+    errors, previous = [], None
+    clk.start()
+    for _ in range(cycles):
+        clk.wait()
+        if previous is not None:
+            correction = servo.update(previous)
+            errors.append(servo.phase_error_ns)
+            if follow:
+                clk.adjust(correction)
+        ft.work(60_000 + int(rng.integers(0, jitter_ns + 1)))  # read + compute
+        previous = dc_time(ft.now_ns())  # the frame goes out
+    return np.array(errors)
+
+
+@pytest.mark.parametrize("drift_ppm", [-80.0, 0.0, 25.0, 100.0])
+def test_dc_servo_follows_a_drifting_reference_clock(drift_ppm: float) -> None:
+    errors = _dc_run(drift_ppm, 3000, follow=True)
+    assert abs(errors[0]) > 10_000  # it started off the target
+    assert np.abs(errors[-1000:]).max() <= 1_000  # and holds it within 1 µs
+    assert not np.any(np.abs(errors[200:]) > 20_000)  # locked within 200 cycles, never lost
+
+
+def test_dc_servo_with_jitter_holds_the_mean_phase() -> None:
+    errors = _dc_run(50.0, 4000, follow=True, jitter_ns=50_000)
+    tail = errors[-2000:]
+    assert abs(float(np.mean(tail))) < 5_000
+    assert np.abs(tail).max() < 100_000
+
+
+def test_without_the_servo_the_phase_walks_away() -> None:
+    errors = _dc_run(100.0, 3000, follow=False)
+    # 100 ppm of a 1 ms cycle: 100 ns a cycle, 0.3 ms over the run
+    assert np.ptp(errors) > 250_000
+
+
+def test_dc_phase_error_wraps_and_steps_later() -> None:
+    servo = DcPhaseServo(P, sync0_start_ns=1_000, lead_ns=200_000)
+    assert servo.phase_error(1_000 - 200_000) == 0
+    assert servo.phase_error(1_000 - 200_000 + 10) == 10
+    assert servo.phase_error(1_000 - 200_000 - 10) == -10
+    assert servo.phase_error(1_000 - 200_000 + 7 * P + 600_000) == -400_000
+    assert servo.update(1_000 - 200_000 + 600_000) == 400_000  # the step is always later
+    with pytest.raises(ValueError, match="lead_ns = 1000000"):
+        DcPhaseServo(P, 0, P)
 
 
 def test_real_clock_smoke() -> None:

@@ -9,6 +9,8 @@ TOML, with the per-slave fields of ethercat_driver_ros2's slave YAML (`vendor_id
     [bus]
     sync0_cycle_ns = 1000000        # default: the scenario's period
     sync0_shift_ns = 0
+    send_offset_ns = 500000         # the frame reaches the reference clock this long before SYNC0
+                                    # (default: half the cycle, the most margin both ways)
     [[bus.slave]]
     position = 0
     role = "drive"
@@ -120,6 +122,9 @@ class BusDescription:
     sync0_cycle_ns: int = 1_000_000
     sync0_shift_ns: int = 0
     source: str = "bus"
+    # Real time with SYNC0: the master's loop follows the reference clock so that each frame passes
+    # it this long before a SYNC0 event (hil/clock.py DcPhaseServo); None: half the cycle.
+    send_offset_ns: int | None = None
     extra: dict = field(default_factory=dict, compare=False)
 
     @property
@@ -129,6 +134,11 @@ class BusDescription:
     @property
     def uses_dc(self) -> bool:
         return any(s.assign_activate for s in self.slaves)
+
+    @property
+    def lead_ns(self) -> int:
+        """The send offset in effect: the frame passes the reference clock this long before SYNC0."""
+        return self.sync0_cycle_ns // 2 if self.send_offset_ns is None else self.send_offset_ns
 
 
 def _int(value, where: str) -> int:
@@ -210,8 +220,20 @@ def bus_from_table(table: dict, source: str = "bus", default_cycle_ns: int = 1_0
     cycle = _int(table.get("sync0_cycle_ns", default_cycle_ns), f"{source}: bus.sync0_cycle_ns")
     if cycle <= 0:
         raise ConfigError(f"{source}: bus.sync0_cycle_ns = {cycle}: must be > 0")
+    offset = table.get("send_offset_ns")
+    if offset is not None:
+        offset = _int(offset, f"{source}: bus.send_offset_ns")
+        if not 0 <= offset < cycle:
+            raise ConfigError(
+                f"{source}: bus.send_offset_ns = {offset}: must be in [0, sync0_cycle_ns = {cycle}) "
+                "(how long before each SYNC0 event the frame reaches the reference clock)"
+            )
     return BusDescription(
-        tuple(slaves), cycle, _int(table.get("sync0_shift_ns", 0), f"{source}: bus.sync0_shift_ns"), source
+        tuple(slaves),
+        cycle,
+        _int(table.get("sync0_shift_ns", 0), f"{source}: bus.sync0_shift_ns"),
+        source,
+        send_offset_ns=offset,
     )
 
 
@@ -233,11 +255,15 @@ def _toml_value(value) -> str:
 
 def bus_to_toml(bus: BusDescription, header: str = "") -> str:
     """TOML text that bus_from_table reads back to the same description."""
-    lines = [f"# {line}" for line in header.splitlines()] + [
-        "[bus]",
-        f"sync0_cycle_ns = {bus.sync0_cycle_ns}",
-        f"sync0_shift_ns = {bus.sync0_shift_ns}",
-    ]
+    lines = (
+        [f"# {line}" for line in header.splitlines()]
+        + [
+            "[bus]",
+            f"sync0_cycle_ns = {bus.sync0_cycle_ns}",
+            f"sync0_shift_ns = {bus.sync0_shift_ns}",
+        ]
+        + ([] if bus.send_offset_ns is None else [f"send_offset_ns = {bus.send_offset_ns}"])
+    )
     for s in bus.slaves:
         lines += ["", "[[bus.slave]]", f"position = {s.position}", f'role = "{s.role}"']
         if s.name:

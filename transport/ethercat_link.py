@@ -16,6 +16,12 @@ open():
 4. OP requested while process data is exchanged (zero torque, controlword 0), until every drive
    reports OP. Any failure reads the AL status and names each drive's AL status code.
 
+With DC SYNC0 configured, `dc_sync0` is the grid the drives latch on (start time 0x0990 and cycle
+0x09A0 of the reference clock, read back after the PRE-OP → SAFE-OP hook) and `dc_time_ns` the DC
+system time the last frame brought back (SOEM adds an FRMW of the reference clock's 0x0910 to the
+process data frame): the real-time loop follows it (hil/clock.py DcPhaseServo). close() reads each DC
+drive's sync error counters 0x1C32:0B/0C/20 (ETG.1020) into `sync_errors` before INIT.
+
 The PDO image layout is transport/pdo.py's; exchange() takes and returns numpy records.
 """
 
@@ -68,6 +74,37 @@ KNOWN_TYPES: dict[tuple[int, int | None], str] = {
 for _name, _kind, _index, _sub in pdo.RXPDO_ENTRIES + pdo.TXPDO_ENTRIES:
     KNOWN_TYPES[(_index, _sub)] = _kind
 
+# AL status codes (ETG.1000.6 Table 11; the texts as SOEM ethercatprint.c ec_ALstatuscode_list), the
+# ones a drive on a DC bus reports; any other code takes pysoem's text.
+AL_STATUS_TEXT = {
+    0x0000: "No error",
+    0x0001: "Unspecified error",
+    0x0011: "Invalid requested state change",
+    0x0012: "Unknown requested state",
+    0x0016: "Invalid mailbox configuration",
+    0x0017: "Invalid sync manager configuration",
+    0x0018: "No valid inputs available",
+    0x0019: "No valid outputs",
+    0x001A: "Synchronization error",
+    0x001B: "Sync manager watchdog",
+    0x001D: "Invalid output configuration",
+    0x001E: "Invalid input configuration",
+    0x002C: "Fatal sync error",
+    0x002D: "No sync error",
+    0x0030: "Invalid DC SYNC configuration",
+    0x0032: "PLL error",
+    0x0034: "DC sync IO error",
+    0x0035: "Invalid DC SYNC cycle time",
+}
+# The DC drive's sync error counters (ETG.1020 0x1C32 SM output parameter): subindex, name, bytes.
+SYNC_ERROR_ENTRIES = (
+    (0x0B, "SM event missed", 2),
+    (0x0C, "cycle time too small", 2),
+    (0x20, "sync error", 1),
+)
+REG_SYNC0_START = 0x0990  # DC start time cyclic operation, u64 system time (ETG.1000.4 Table 61)
+REG_SYNC0_CYCLE = 0x09A0  # SYNC0 cycle time, u32 ns
+
 STATE_READ_ATTEMPTS = 5
 EMERGENCIES_PER_SLAVE = 8  # read at most this many from one mailbox after a fault
 SOEM_MIN_TIMEOUTS_US = {"ret": 50_000, "eeprom": 200_000, "tx_mailbox": 200_000}
@@ -90,6 +127,12 @@ def _patient_soem(pysoem) -> None:
     for name, value in SOEM_MIN_TIMEOUTS_US.items():
         if getattr(timeouts, name) < value:
             setattr(timeouts, name, value)
+
+
+def al_status_text(code: int) -> str:
+    if code in AL_STATUS_TEXT:
+        return AL_STATUS_TEXT[code]
+    return str(_pysoem().al_status_code_to_string(code))
 
 
 def _pysoem():
@@ -166,6 +209,11 @@ class EthercatLink:
         self.cycles = 0
         self.wkc_errors = 0
         self._hook_errors: list[BaseException] = []
+        # (start time, cycle) of the SYNC0 events in DC system time, ns; None without SYNC0
+        self.dc_sync0: tuple[int, int] | None = None
+        self.dc_lead_ns = bus.lead_ns if bus is not None else 0  # the frame's target before SYNC0
+        # per DC drive after close(): {"drive", "joint", "position", counters by name or "error"}
+        self.sync_errors: list[dict] = []
 
     pipelined = True  # send_processdata() and receive_processdata() are separate halves
 
@@ -389,9 +437,68 @@ class EthercatLink:
             for r, t in zip(self.rx_layouts, self.tx_layouts)
         )
         self.expected_wkc = master.expected_wkc
+        self.dc_sync0 = self._read_sync0_grid()
         if master.state_check(_pysoem().SAFEOP_STATE, 50_000) != _pysoem().SAFEOP_STATE:
             self._wait_state(_pysoem().SAFEOP_STATE, self.state_timeout_s, exchange=False)
         return size
+
+    def _read_sync0_grid(self) -> tuple[int, int] | None:
+        """SYNC0's start time and cycle as the reference clock (the first slave with SYNC0) holds
+        them: SOEM's dc_sync wrote them in the hook (ethercatdc.c ecx_dcsync0)."""
+        if self.bus is None:
+            return None
+        for spec in self.bus.slaves:
+            if spec.assign_activate:
+                slave = self._open_master().slaves[spec.position]
+                start = int.from_bytes(bytes(slave._fprd(REG_SYNC0_START, 8, 50_000)), "little")
+                cycle = int.from_bytes(bytes(slave._fprd(REG_SYNC0_CYCLE, 4, 50_000)), "little")
+                if cycle <= 0:
+                    raise LinkError(
+                        f"{self.ifname}: slave {spec.position}: SYNC0 cycle 0x09A0 reads 0 after dc_sync"
+                    )
+                return start, cycle
+        return None
+
+    @property
+    def dc_time_ns(self) -> int:
+        """The DC system time the last frame brought back (pysoem master.dc_time)."""
+        return int(self._open_master().dc_time)
+
+    def read_sync_errors(self) -> list[dict]:
+        """Each DC drive's 0x1C32:0B (SM event missed), :0C (cycle time too small), :20 (sync
+        error), read over SDO once (diagnostics: a drive that does not answer is named, not
+        retried, so a lost bus costs one mailbox timeout a drive)."""
+        if self.master is None or self.bus is None:
+            return []
+        pysoem = _pysoem()
+        found = []
+        try:
+            self.master.read_state()
+        except Exception:  # noqa: BLE001 - then every slave reads as state 0 below
+            pass
+        for d, spec in enumerate(self.bus.drives):
+            if not spec.assign_activate:
+                continue
+            item: dict = {"drive": d, "joint": self.drive_names[d], "position": spec.position}
+            slave = self.master.slaves[spec.position]
+            if slave.state & 0x0F not in (2, 4, 8):  # no mailbox without PRE-OP, SAFE-OP or OP
+                item["error"] = f"not read (AL state {_state_name(slave.state)})"
+                found.append(item)
+                continue
+            for sub, name, size in SYNC_ERROR_ENTRIES:
+                try:
+                    data = slave.sdo_read(0x1C32, sub, size, release_gil=self.release_gil)
+                    item[name] = int.from_bytes(bytes(data)[:size], "little")
+                except (pysoem.SdoError, pysoem.WkcError, pysoem.MailboxError, pysoem.PacketError) as error:
+                    what = (
+                        f"abort 0x{error.abort_code:08X}"
+                        if hasattr(error, "abort_code")
+                        else type(error).__name__
+                    )
+                    item["error"] = f"0x1C32:{sub:02X} unreadable ({what})"
+                    break
+            found.append(item)
+        return found
 
     def _to_op(self) -> None:
         pysoem = _pysoem()
@@ -455,7 +562,6 @@ class EthercatLink:
 
     def describe_states(self) -> str:
         """Each drive's AL state and AL status code, as text (reads the states first)."""
-        pysoem = _pysoem()
         if self.master is None:
             return "link not open"
         try:
@@ -481,8 +587,11 @@ class EthercatLink:
             )
             text = f"{who}: {_state_name(s.state)}"
             if code:
-                text += f", AL status code 0x{code:04X} ({pysoem.al_status_code_to_string(code)})"
+                text += f", AL status code 0x{code:04X} ({al_status_text(code)})"
             parts.append(text)
+        if self.dc_sync0 is not None:  # DC drives: what their sync error counters say now
+            self.sync_errors = self.read_sync_errors()
+            parts.append("sync error counters (0x1C32): " + format_sync_errors(self.sync_errors, every=True))
         return "; ".join(parts)
 
     @staticmethod
@@ -658,6 +767,20 @@ class EthercatLink:
             return
         pysoem = _pysoem()
         try:
+            if master.slaves and self.dc_sync0 is not None:
+                # SAFE-OP first: the counters take mailbox frames, which would starve the SM
+                # watchdog in OP; SAFE-OP has no output watchdog.
+                master.state = pysoem.SAFEOP_STATE
+                master.write_state()
+                master.state_check(pysoem.SAFEOP_STATE, 50_000)
+                self.master = master
+                try:
+                    self.sync_errors = self.read_sync_errors()
+                finally:
+                    self.master = None
+        except Exception as error:  # the bus may be gone: what was read stands
+            log.warning("%s: reading the sync error counters failed: %s", self.ifname, error)
+        try:
             if master.slaves:
                 master.state = pysoem.INIT_STATE | pysoem.STATE_ACK  # ack: also leaves an error state
                 master.write_state()
@@ -673,6 +796,22 @@ class EthercatLink:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def format_sync_errors(items: list[dict], every: bool = False) -> str:
+    """One drive's counters per part: "joint2 (slave 1) SM event missed 3, ..."; drives whose
+    counters are all 0 only with ``every`` (then "all 0" when none counted)."""
+    parts = []
+    for item in items:
+        counts = ", ".join(f"{name} {item[name]}" for _, name, _ in SYNC_ERROR_ENTRIES if item.get(name))
+        where = f"{item['joint']} (slave {item['position']})"
+        if "error" in item:
+            parts.append(f"{where} {counts + ', ' if counts else ''}{item['error']}")
+        elif counts:
+            parts.append(f"{where} {counts}")
+    if not parts and every:
+        return "all 0" if items else "no DC drive"
+    return "; ".join(parts)
 
 
 def _state_name(state: int) -> str:
@@ -743,7 +882,7 @@ def _scan_slave(pysoem, position: int, s) -> dict:
         "name": s.name,
         "state": _state_name(s.state),
         "al_status_code": s.al_status,
-        "al_status_text": pysoem.al_status_code_to_string(s.al_status) if s.al_status else "",
+        "al_status_text": al_status_text(s.al_status) if s.al_status else "",
         "mailbox": [
             name
             for bit, name in ((0x01, "AoE"), (0x02, "EoE"), (0x04, "CoE"), (0x08, "FoE"), (0x10, "SoE"))
