@@ -214,6 +214,8 @@ class EthercatLink:
         self.dc_lead_ns = bus.lead_ns if bus is not None else 0  # the frame's target before SYNC0
         # per DC drive after close(): {"drive", "joint", "position", counters by name or "error"}
         self.sync_errors: list[dict] = []
+        self.late_emergencies: list = []  # pysoem Emergency objects met while reading the counters
+        self._emergency_sink: set[int] = set()
 
     pipelined = True  # send_processdata() and receive_processdata() are separate halves
 
@@ -250,6 +252,7 @@ class EthercatLink:
                 f"does it exist, and do you have CAP_NET_RAW (root)?"
             ) from None
         self.master = master
+        self._emergency_sink = set()
         try:
             self._config_init()
             self.config_map()
@@ -481,6 +484,11 @@ class EthercatLink:
                 continue
             item: dict = {"drive": d, "joint": self.drive_names[d], "position": spec.position}
             slave = self.master.slaves[spec.position]
+            if spec.position not in self._emergency_sink:
+                # an emergency waiting in the mailbox would otherwise come out of sdo_read as an
+                # exception; kept for the record, read_emergencies() reports its own
+                slave.add_emergency_callback(self.late_emergencies.append)
+                self._emergency_sink.add(spec.position)
             if slave.state & 0x0F not in (2, 4, 8):  # no mailbox without PRE-OP, SAFE-OP or OP
                 item["error"] = f"not read (AL state {_state_name(slave.state)})"
                 found.append(item)
