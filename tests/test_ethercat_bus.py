@@ -500,3 +500,50 @@ def test_hil_run_without_dc_fails_in_one_line_naming_the_drive_and_the_al_status
         "drive joint1 (slave 0): SAFE-OP + ERROR, AL status code 0x0030 (Invalid DC SYNC configuration)"
         in lines[0]
     )
+
+
+def _image(disable_complete_access: bool, bus) -> tuple:
+    """What SOEM's config_map maps: the IO map size and each slave's output/input lengths."""
+    master = _open(bus)
+    try:
+        if disable_complete_access:  # SOEM then reads the mapping subindex by subindex
+            for s in master.slaves:
+                s._disable_complete_access()
+        size = master.config_map()
+        return size, [(len(s.output), len(s.input)) for s in master.slaves]
+    finally:
+        _close(master)
+
+
+def test_complete_access_reads_and_writes_whole_objects_and_config_map_maps_the_same(dc_bus):
+    master = _open(dc_bus)
+    try:
+        s = master.slaves[1]
+        assign = bytes(s.sdo_read(0x1C12, 0, ca=True))  # subindex 0 as 16 bits, then the PDO index
+        assert assign[0] == 1 and struct.unpack_from("<H", assign, 2)[0] == 0x1600
+        mapping = bytes(s.sdo_read(0x1600, 0, ca=True))
+        n = mapping[0]
+        single = [_u(bytes(s.sdo_read(0x1600, k))) for k in range(1, n + 1)]
+        assert (
+            n == _u(bytes(s.sdo_read(0x1600, 0))) and list(struct.unpack_from(f"<{n}I", mapping, 2)) == single
+        )
+        # a new mapping in one download; read back whole and subindex by subindex
+        new = struct.pack("<BxII", 2, 0x60400010, 0x60710010)
+        s.sdo_write(0x1600, 0, new, ca=True)
+        assert bytes(s.sdo_read(0x1600, 0, ca=True))[: len(new)] == new
+        assert [_u(bytes(s.sdo_read(0x1600, k))) for k in range(3)] == [2, 0x60400010, 0x60710010]
+        # what a real drive refuses whole it refuses in one transfer too
+        with pytest.raises(pysoem.SdoError) as refused:
+            s.sdo_write(0x1600, 0, struct.pack("<BxI", 1, 0x60410010), ca=True)  # statusword into an RxPDO
+        assert refused.value.abort_code == 0x06040041
+        s.sdo_write(0x1600, 0, mapping, ca=True)  # the drive's own mapping back
+        assert bytes(s.sdo_read(0x1600, 0, ca=True)) == mapping
+        with pytest.raises(pysoem.SdoError) as single_entry:
+            s.sdo_read(0x6041, 0, ca=True)
+        assert single_entry.value.abort_code == 0x06010000
+    finally:
+        _close(master)
+    # SOEM's config_map takes its complete-access path (ecx_readPDOmapCA) when the SII advertises it,
+    # as this profile's does; an abort there would be a ConfigMapError. Same image either way.
+    with_ca, without_ca = _image(False, dc_bus), _image(True, dc_bus)
+    assert with_ca == without_ca and with_ca[0] > 0

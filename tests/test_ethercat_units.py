@@ -347,10 +347,17 @@ def test_sdo_expedited_normal_segmented_and_aborts(chain, emulator):
     assert struct.unpack_from("<I", reply, 12)[0] == 0x06090030
     reply = request(struct.pack("<HBHBI", 0x2000, 0x2B, cia402.STATUSWORD, 0, 1))
     assert struct.unpack_from("<I", reply, 12)[0] == 0x06010002
-    # complete access is not offered
+    # complete access: the whole of 0x1C12 (subindex 0 padded to 16 bits, then the PDO index), and
+    # the aborts of a single-entry object and of a subindex other than 0/1
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x50, 0x1C12, 0, 0))
+    assert reply[8] & 0x10 and reply[8] & 0x02 and reply[12:16] == b"\x01\x00\x00\x16"
     assert (
-        struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x50, 0x1C12, 0, 0)), 12)[0]
-        == 0x06010004
+        struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x50, 0x6041, 0, 0)), 12)[0]
+        == 0x06010000
+    )
+    assert (
+        struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x50, 0x1C12, 2, 0)), 12)[0]
+        == 0x06010000
     )
     # segmented upload: 200 bytes = 112 in the initiate response + 88 in one segment
     reply = request(_upload(LONG_STRING_INDEX, 0))
@@ -389,6 +396,51 @@ def test_coe_server_repeated_counter_unknown_protocol_and_short_last_segment():
     assert seg[8] == 0x01 and seg[9:17] == b"x" * 8
     error = server.handle(struct.pack("<HHBB", 4, 0, 0, 0x34) + b"\x00\x00\x00\x00")  # FoE: not served
     assert error[5] & 0x0F == 0x00 and struct.unpack_from("<H", error, 8)[0] == 0x0002
+
+
+def test_complete_access_segmented_both_ways_gaps_and_a_server_without_it():
+    od = ObjectDictionary()
+    values = {k: 0x1000 + k for k in range(1, 21)}  # 20 u32: 82 bytes, more than one 48-byte mailbox
+    od.add(0x2100, 0, "n", "u8", lambda: 20)
+    for k in values:
+        od.add(0x2100, k, f"v{k}", "u32", lambda k=k: values[k], lambda v, k=k: values.__setitem__(k, v))
+    od.add_constant(0x2200, 0, "n", "u8", 3)
+    od.add_constant(0x2200, 3, "gap", "u8", 3)
+    server, counter = CoeServer(od, out_size=48), iter(range(1, 1000))
+
+    def request(body: bytes) -> bytes:
+        reply = server.handle(
+            struct.pack("<HHBB", len(body), 0, 0, 0x03 | (next(counter) % 7 + 1) << 4) + body
+        )
+        assert isinstance(reply, bytes)
+        return reply
+
+    whole = bytes([20, 0]) + b"".join(struct.pack("<I", v) for v in values.values())
+    first = request(struct.pack("<HBHBI", 0x2000, 0x50, 0x2100, 0, 0))
+    assert first[8] == 0x51 and struct.unpack_from("<I", first, 12)[0] == len(whole)
+    got, toggle = bytearray(first[16 : 6 + struct.unpack_from("<H", first)[0]]), 0
+    while len(got) < len(whole):
+        seg = request(struct.pack("<HB", 0x2000, 0x60 | toggle) + bytes(7))
+        length = struct.unpack_from("<H", seg)[0] - 3
+        got += seg[9 : 9 + length - ((seg[8] >> 1 & 7) if length == 7 else 0)]
+        toggle ^= 0x10
+    assert bytes(got) == whole
+    # download from subindex 1, segmented: 20 new values
+    new = b"".join(struct.pack("<I", 0x5000 + k) for k in range(1, 21))
+    room = 48 - 16
+    reply = request(struct.pack("<HBHBI", 0x2000, 0x31, 0x2100, 1, len(new)) + new[:room])
+    assert reply[8] == 0x60
+    rest, toggle = new[room:], 0
+    while rest:
+        chunk, rest = rest[: room + 7], rest[room + 7 :]
+        reply = request(struct.pack("<HB", 0x2000, toggle | (0 if rest else 1)) + chunk)
+        toggle ^= 0x10
+    assert reply[8] & 0xE0 == 0x20 and values[1] == 0x5001 and values[20] == 0x5014
+    gap = request(struct.pack("<HBHBI", 0x2000, 0x50, 0x2200, 0, 0))
+    assert struct.unpack_from("<I", gap, 12)[0] == 0x06010004
+    server.complete_access = False
+    refused = request(struct.pack("<HBHBI", 0x2000, 0x50, 0x2100, 0, 0))
+    assert refused[8] == 0x80 and struct.unpack_from("<I", refused, 12)[0] == 0x06010000
 
 
 # -- SII / ESI ---------------------------------------------------------------------------------------
@@ -520,6 +572,7 @@ def test_each_shipped_profile_parses_back_to_the_same_description():
     assert shipped.read_text() == esi_xml(desc)  # the shipped file is the generator's output
     back = load_esi(shipped)
     assert back == desc and back.dc.required and not back.pdo_fixed
+    assert back.coe_details & 0x20 and parse_sii(build_sii(back))["general"]["coe_details"] & 0x20  # CA
     assert build_sii(back) == build_sii(desc)
     cst = drive_description(IDENTITY)
     assert description_from_esi(esi_xml(cst)) == cst and not cst.dc.required

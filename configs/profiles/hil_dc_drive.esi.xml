@@ -127,7 +127,7 @@
           </Entry>
         </TxPdo>
         <Mailbox DataLinkLayer="1">
-          <CoE SdoInfo="1" PdoAssign="1" PdoConfig="1" PdoUpload="0" CompleteAccess="0" />
+          <CoE SdoInfo="1" PdoAssign="1" PdoConfig="1" PdoUpload="0" CompleteAccess="1" />
         </Mailbox>
         <Dc>
           <OpMode>

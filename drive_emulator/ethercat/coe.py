@@ -11,8 +11,17 @@ Served: expedited and normal upload and download, segmented upload and download,
 object dictionary's CiA 301 code), master abort, and SDO information (ETG.1000.6 §5.6.3: get OD list
 in fragments, get object description, get entry description with access rights and PDO mapping
 flags; the layout is what SOEM 1.4 ecx_readODlist/ecx_readODdescription/ecx_readOEsingle parse:
-CoE header, opcode, reserved, fragments left u16, data). Not served: complete access (abort
-0x06010004; the SII does not advertise it).
+CoE header, opcode, reserved, fragments left u16, data).
+
+Complete access (ETG.1000.6 §5.6.2, command bit 4: upload 0x50, download 0x31; SOEM ecx_SDOread /
+ecx_SDOwrite with CA, ecx_readPDOmapCA): the whole object in one transfer, from subindex 0 (its u8
+value padded to 16 bits, as SOEM's ec_PDOassignt/ec_PDOdesct/ec_SMcommtypet lay it out) or from
+subindex 1, every subindex up to the highest the object has, expedited, normal or segmented by size.
+A download writes subindex 0 := 0, the entries, then subindex 0 := its new value, so a PDO mapping
+is checked as the subindex-by-subindex sequence is. Aborts: 0x06010000 for a server without complete
+access, a subindex other than 0/1 or an object with one entry only; 0x06010004 for an object with a
+gap in its subindices or a string entry (variable length). Whether a device advertises it is its
+SII's CoE details bit 0x20 (ESI Mailbox/CoE@CompleteAccess).
 """
 
 from __future__ import annotations
@@ -68,8 +77,15 @@ def next_counter(counter: int) -> int:
 class CoeServer:
     """One drive's mailbox endpoint. `out_size` is the SM1 length (the largest reply)."""
 
-    def __init__(self, od: ObjectDictionary, out_size: int = 128, drive: int | None = None):
+    def __init__(
+        self,
+        od: ObjectDictionary,
+        out_size: int = 128,
+        drive: int | None = None,
+        complete_access: bool = True,
+    ):
         self.od = od
+        self.complete_access = complete_access
         self.out_size = out_size
         self.drive = drive
         self.stats = {"requests": 0, "aborts": 0, "mailbox_errors": 0, "repeated": 0}
@@ -251,19 +267,66 @@ class CoeServer:
             log.exception("drive %s: SDO 0x%04X:%02X failed", self.drive, index, sub)
             return self._abort(index, sub, ABORT_GENERAL)
 
+    # -- complete access ----------------------------------------------------------------------
+    def _complete_entries(self, index: int, sub: int) -> list:
+        """The entries a complete access to index from sub (0 or 1) covers, sub 0 first."""
+        if not self.complete_access:
+            raise SdoAbort(ABORT_UNSUPPORTED, index, sub, detail="complete access not supported")
+        if sub > 1:
+            raise SdoAbort(ABORT_UNSUPPORTED, index, sub, detail="complete access starts at subindex 0 or 1")
+        entries = [e for e in self.od if e.index == index]
+        if not entries:
+            self.od.entry(index, 0)  # raises the object-missing abort
+        subs = [e.subindex for e in entries]
+        if subs == [0]:
+            raise SdoAbort(
+                ABORT_UNSUPPORTED, index, sub, detail="a single-entry object has no complete access"
+            )
+        if subs != list(range(len(subs))) or any(e.datatype == "str" for e in entries):
+            raise SdoAbort(
+                ABORT_COMPLETE_ACCESS, index, sub, detail="subindex gaps or variable-length entries"
+            )
+        return entries
+
+    def _complete_upload_data(self, index: int, sub: int) -> bytes:
+        entries = self._complete_entries(index, sub)
+        head = entries[0].encode().ljust(2, b"\x00") if sub == 0 else b""  # subindex 0 as 16 bits
+        return head + b"".join(e.encode() for e in entries[1:])
+
+    def _complete_download(self, index: int, sub: int, data: bytes) -> None:
+        entries = self._complete_entries(index, sub)
+        count_entry, values, offset = entries[0], [], 0
+        count = data[0] if sub == 0 and data else None
+        offset = 2 if sub == 0 else 0
+        for entry in entries[1:]:
+            if offset >= len(data):
+                break
+            size = entry.size_bytes
+            if offset + size > len(data):
+                raise SdoAbort(ABORT_TOO_SHORT, index, entry.subindex, detail="data ends inside an entry")
+            values.append((entry, data[offset : offset + size]))
+            offset += size
+        if offset < len(data):
+            raise SdoAbort(ABORT_TOO_LONG, index, sub, detail=f"{len(data) - offset} bytes beyond the object")
+        if count is not None and count_entry.writable:
+            self._store(count_entry, b"\x00")  # entries are written with subindex 0 = 0 (CiA 301)
+        for entry, value in values:
+            self._store(entry, value)
+        if count is not None and (count_entry.writable or count != count_entry.getter()):
+            self._store(count_entry, bytes([count]))
+
     def _upload_initiate(self, command: int, index: int, sub: int) -> bytes:
         self._upload = self._download = None
-        if command & 0x10:
-            raise SdoAbort(ABORT_COMPLETE_ACCESS, index, sub)
-        data = self.od.entry(index, sub).encode()
+        ca = command & 0x10
+        data = self._complete_upload_data(index, sub) if ca else self.od.entry(index, sub).encode()
         if 0 < len(data) <= 4:
-            cmd = 0x43 | (4 - len(data)) << 2  # expedited, size indicated
+            cmd = 0x43 | ca | (4 - len(data)) << 2  # expedited, size indicated
             return self._reply(cmd, index, sub, data.ljust(4, b"\x00"))
         room = self.out_size - MBX_HEADER_SIZE - SDO_HEADER_SIZE
         first, rest = data[:room], data[room:]
         if rest:
             self._upload = (index, sub, rest, 0x00)
-        return self._reply(0x41, index, sub, struct.pack("<I", len(data)) + first)
+        return self._reply(0x41 | ca, index, sub, struct.pack("<I", len(data)) + first)
 
     def _upload_segment(self, command: int) -> bytes:
         if self._upload is None:
@@ -282,11 +345,11 @@ class CoeServer:
 
     def _download_initiate(self, command: int, index: int, sub: int, body: bytes) -> bytes:
         self._upload = self._download = None
-        if command & 0x10:
-            raise SdoAbort(ABORT_COMPLETE_ACCESS, index, sub)
-        entry = self.od.entry(index, sub)  # aborts for a missing object/subindex
         if len(body) < SDO_HEADER_SIZE:
             raise SdoAbort(ABORT_COMMAND, index, sub, detail="download request shorter than 10 bytes")
+        if command & 0x10:
+            return self._complete_download_initiate(command, index, sub, body)
+        entry = self.od.entry(index, sub)  # aborts for a missing object/subindex
         if command & 0x02:  # expedited
             size = 4 - (command >> 2 & 0x03) if command & 0x01 else (entry.size_bytes or 4)
             self._store(entry, body[6 : 6 + size])
@@ -302,9 +365,26 @@ class CoeServer:
                 sub,
                 detail=f"{entry.name} is {entry.size_bytes} bytes, download announces {size}",
             )
+        return self._download_first(index, sub, size, data, lambda whole: self._store(entry, whole))
+
+    def _complete_download_initiate(self, command: int, index: int, sub: int, body: bytes) -> bytes:
+        self._complete_entries(index, sub)  # refused before any data when not served
+        if command & 0x02:
+            size = 4 - (command >> 2 & 0x03) if command & 0x01 else 4
+            self._complete_download(index, sub, body[6 : 6 + size])
+            return self._reply(0x60, index, sub)
+        if not command & 0x01:
+            raise SdoAbort(ABORT_COMMAND, index, sub, detail="normal download without a size")
+        size = struct.unpack_from("<I", body, 6)[0]
+        return self._download_first(
+            index, sub, size, body[10 : 10 + size], lambda whole: self._complete_download(index, sub, whole)
+        )
+
+    def _download_first(self, index: int, sub: int, size: int, data: bytes, finish) -> bytes:
+        """A normal download's first frame: done at once, or segments to follow (then finish(data))."""
         if len(data) < size:
             self._download = {
-                "entry": entry,
+                "finish": finish,
                 "index": index,
                 "sub": sub,
                 "size": size,
@@ -312,7 +392,7 @@ class CoeServer:
                 "toggle": 0x00,
             }
         else:
-            self._store(entry, data)
+            finish(data)
         return self._reply(0x60, index, sub)
 
     def _download_segment(self, command: int, body: bytes) -> bytes:
@@ -336,7 +416,7 @@ class CoeServer:
             self._download = None
             if len(state["data"]) != state["size"]:
                 raise SdoAbort(ABORT_TOO_SHORT, index, sub, detail="less segment data than announced")
-            self._store(state["entry"], bytes(state["data"]))
+            state["finish"](bytes(state["data"]))
         return reply
 
     def _store(self, entry, data: bytes) -> None:

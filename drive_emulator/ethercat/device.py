@@ -56,6 +56,7 @@ COE_DETAILS_SDO = 0x01
 COE_DETAILS_SDO_INFO = 0x02
 COE_DETAILS_PDO_ASSIGN = 0x04
 COE_DETAILS_PDO_CONFIG = 0x08
+COE_DETAILS_COMPLETE_ACCESS = 0x20  # SII general category byte 5 (SOEM ECT_COEDET_SDOCA)
 
 # CiA-402 objects a drive twin may map (CiA 402-2 object list; directions as drives publish them).
 RX_MAPPABLE = frozenset(
@@ -291,7 +292,11 @@ def dc_drive_description(watchdog_s: float = 0.1) -> DeviceDescription:
         rxpdo=_pdo(0x1600, "RxPDO CSP/CST", 2, DC_RX_DEFAULT),
         txpdo=_pdo(0x1A00, "TxPDO CSP/CST", 3, DC_TX_DEFAULT),
         watchdog_time=watchdog_ticks(watchdog_s),
-        coe_details=COE_DETAILS_SDO | COE_DETAILS_SDO_INFO | COE_DETAILS_PDO_ASSIGN | COE_DETAILS_PDO_CONFIG,
+        coe_details=COE_DETAILS_SDO
+        | COE_DETAILS_SDO_INFO
+        | COE_DETAILS_PDO_ASSIGN
+        | COE_DETAILS_PDO_CONFIG
+        | COE_DETAILS_COMPLETE_ACCESS,
         pdo_fixed=False,
         dc=DcSpec(required=True, description="DC SYNC0 (required for CSP/CST)"),
     )

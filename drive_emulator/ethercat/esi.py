@@ -9,7 +9,7 @@ a drive twin can be built from an ESI file.
 
 What is read: identity (Vendor/Id, Type ProductCode/RevisionNo), name, SMs, the first RxPdo/TxPdo
 (Fixed attribute: whether the mapping may be changed), Mailbox/CoE flags (SdoInfo, PdoAssign,
-PdoConfig), Dc/OpMode (AssignActivate; an op mode without a free-run alternative means the device
+PdoConfig, CompleteAccess), Dc/OpMode (AssignActivate; an op mode without a free-run alternative means the device
 needs DC), ESC watchdog registers, EEPROM config data, and Profile/Dictionary objects with their
 PdoMapping flag (R/T) for what may be mapped.
 """
@@ -24,6 +24,7 @@ import defusedxml.ElementTree as SafeET
 from defusedxml import DefusedXmlException
 
 from drive_emulator.ethercat.device import (
+    COE_DETAILS_COMPLETE_ACCESS,
     COE_DETAILS_PDO_ASSIGN,
     COE_DETAILS_PDO_CONFIG,
     COE_DETAILS_SDO,
@@ -146,7 +147,7 @@ def esi_xml(desc: DeviceDescription) -> str:
         PdoAssign=flag(COE_DETAILS_PDO_ASSIGN),
         PdoConfig=flag(COE_DETAILS_PDO_CONFIG),
         PdoUpload="0",
-        CompleteAccess="0",
+        CompleteAccess=flag(COE_DETAILS_COMPLETE_ACCESS),
     )
     if desc.dc is not None:
         dc = ET.SubElement(device, "Dc")
@@ -291,6 +292,7 @@ def _description(root: ET.Element, device: ET.Element) -> DeviceDescription:
             ("SdoInfo", COE_DETAILS_SDO_INFO),
             ("PdoAssign", COE_DETAILS_PDO_ASSIGN),
             ("PdoConfig", COE_DETAILS_PDO_CONFIG),
+            ("CompleteAccess", COE_DETAILS_COMPLETE_ACCESS),
         ):
             if coe.get(attr, "0") in ("1", "true"):
                 details |= bit
