@@ -547,3 +547,53 @@ def test_complete_access_reads_and_writes_whole_objects_and_config_map_maps_the_
     # as this profile's does; an abort there would be a ConfigMapError. Same image either way.
     with_ca, without_ca = _image(False, dc_bus), _image(True, dc_bus)
     assert with_ca == without_ca and with_ca[0] > 0
+
+
+def test_hil_run_realtime_follows_sync0_and_reports_phase_and_sync_counters(tmp_path, veth_pair):
+    """`hil run --clock realtime` over the DC bus: the loop follows the reference clock and the
+    summary carries the frames' phase against SYNC0 and each drive's 0x1C32 sync counters. The
+    phase is not bounded here (this shared 2-core machine misses deadlines, and the emulated
+    reference clock stamps a frame when the emulator process gets to it); tests/test_clock.py
+    checks that the servo holds it."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import start_ethercat_emulator
+
+    repo = Path(__file__).resolve().parents[1]
+    scenario = tmp_path / "dc_rt.toml"
+    scenario.write_text(
+        f'base = "{repo / "tests" / "data" / "realtime_gentle.toml"}"\n'
+        f'[transport]\nkind = "ethercat"\nbus = "{repo / "configs" / "arm6" / "bus_dc.toml"}"\n'
+    )
+    master_if, drives_if = veth_pair
+    emulator = start_ethercat_emulator(drives_if, "--esi", str(DC_DRIVE_ESI), "--clock", "realtime")
+    try:
+        result = subprocess.run(
+            [sys.executable, "-m", "hil.cli", "run", str(scenario), "--ifname", master_if]
+            + ["--clock", "realtime", "--controller", "idc", "--model", "urdf", "--json"]
+            + ["--log", str(tmp_path / "dc.cyclelog")],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    finally:
+        emulator.send_signal(signal.SIGINT)
+        emulator.wait(20)
+    assert result.returncode == 0, result.stderr[-3000:]
+    out = json.loads(result.stdout)
+    dc = out["dc_phase"]
+    assert dc["send_offset_us"] == 500.0 and dc["sync0_cycle_us"] == 1000.0
+    assert dc["frames"] > out["cycles"] // 2
+    assert 0 <= dc["abs_p50_us"] <= dc["abs_p99_us"] <= dc["abs_max_us"] <= 500.0
+    assert "DC phase" in result.stderr  # the loop's closing note
+    counters = out["sync_errors"]
+    assert [c["joint"] for c in counters] == [f"joint{k}" for k in range(1, 7)]
+    for c in counters:
+        assert "error" not in c, c
+        assert all(isinstance(c[k], int) for k in ("SM event missed", "cycle time too small", "sync error"))
+        if any(c[k] for k in ("SM event missed", "cycle time too small", "sync error")):
+            assert "warning: sync errors (0x1C32:0B/0C/20): " in result.stderr and c["joint"] in result.stderr

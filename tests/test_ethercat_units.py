@@ -653,3 +653,28 @@ def test_mapping_objects_refuse_what_a_real_drive_refuses(emulator):
     with pytest.raises(SdoAbort) as info:
         fixed.od.write(0x1600, 0, 0)
     assert info.value.code == 0x06010002
+
+
+def test_bus_send_offset_is_validated_naming_key_value_and_bound():
+    from hilbase.errors import ConfigError
+    from transport.bus import bus_from_table
+
+    table = {"sync0_cycle_ns": 1_000_000, "slave": [{"position": 0, "joint": "j", "assign_activate": 0x300}]}
+    assert bus_from_table(table, "b.toml").lead_ns == 500_000  # default: half the cycle
+    assert bus_from_table({**table, "send_offset_ns": 200_000}, "b.toml").lead_ns == 200_000
+    with pytest.raises(
+        ConfigError, match=r"b.toml: bus.send_offset_ns = 1000000: must be in \[0, sync0_cycle_ns = 1000000\)"
+    ):
+        bus_from_table({**table, "send_offset_ns": 1_000_000}, "b.toml")
+
+
+def test_al_status_texts_of_a_dc_bus():
+    from transport.ethercat_link import al_status_text, format_sync_errors
+
+    assert al_status_text(0x001A) == "Synchronization error" and al_status_text(0x002C) == "Fatal sync error"
+    items = [
+        {"joint": "joint1", "position": 0, "SM event missed": 0, "cycle time too small": 0, "sync error": 0},
+        {"joint": "joint2", "position": 1, "SM event missed": 3, "cycle time too small": 0, "sync error": 1},
+    ]
+    assert format_sync_errors(items) == "joint2 (slave 1) SM event missed 3, sync error 1"
+    assert format_sync_errors(items[:1], every=True) == "all 0"
