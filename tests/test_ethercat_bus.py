@@ -519,24 +519,23 @@ def test_complete_access_reads_and_writes_whole_objects_and_config_map_maps_the_
     master = _open(dc_bus)
     try:
         s = master.slaves[1]
+        # the assignment in one download (earlier tests leave the module's bus as they wrote it)
+        s.sdo_write(0x1C12, 0, struct.pack("<BxH", 1, 0x1600), ca=True)
         assign = bytes(s.sdo_read(0x1C12, 0, ca=True))  # subindex 0 as 16 bits, then the PDO index
         assert assign[0] == 1 and struct.unpack_from("<H", assign, 2)[0] == 0x1600
-        mapping = bytes(s.sdo_read(0x1600, 0, ca=True))
-        n = mapping[0]
-        single = [_u(bytes(s.sdo_read(0x1600, k))) for k in range(1, n + 1)]
-        assert (
-            n == _u(bytes(s.sdo_read(0x1600, 0))) and list(struct.unpack_from(f"<{n}I", mapping, 2)) == single
-        )
+        assert [_u(bytes(s.sdo_read(0x1C12, k))) for k in range(2)] == [1, 0x1600]
         # a new mapping in one download; read back whole and subindex by subindex
-        new = struct.pack("<BxII", 2, 0x60400010, 0x60710010)
+        new = struct.pack("<BxIII", 3, 0x60400010, 0x60710010, 0x60600008)
         s.sdo_write(0x1600, 0, new, ca=True)
-        assert bytes(s.sdo_read(0x1600, 0, ca=True))[: len(new)] == new
-        assert [_u(bytes(s.sdo_read(0x1600, k))) for k in range(3)] == [2, 0x60400010, 0x60710010]
+        mapping = bytes(s.sdo_read(0x1600, 0, ca=True))
+        assert mapping[: len(new)] == new
+        single = [_u(bytes(s.sdo_read(0x1600, k))) for k in range(4)]
+        assert single == [3, 0x60400010, 0x60710010, 0x60600008]
         # what a real drive refuses whole it refuses in one transfer too
         with pytest.raises(pysoem.SdoError) as refused:
             s.sdo_write(0x1600, 0, struct.pack("<BxI", 1, 0x60410010), ca=True)  # statusword into an RxPDO
         assert refused.value.abort_code == 0x06040041
-        s.sdo_write(0x1600, 0, mapping, ca=True)  # the drive's own mapping back
+        s.sdo_write(0x1600, 0, mapping, ca=True)
         assert bytes(s.sdo_read(0x1600, 0, ca=True)) == mapping
         with pytest.raises(pysoem.SdoError) as single_entry:
             s.sdo_read(0x6041, 0, ca=True)
