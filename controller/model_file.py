@@ -33,7 +33,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pinocchio as pin
@@ -41,7 +41,6 @@ import pinocchio as pin
 from hilbase.urdf import build_pinocchio_model
 
 from .friction import FrictionModel
-from .identification import IdentificationResult
 from .regressor import (
     FRICTION_FIELDS,
     joint_names,
@@ -49,6 +48,9 @@ from .regressor import (
     pin_model_with_parameters,
     standard_parameter_names,
 )
+
+if TYPE_CHECKING:  # identification pulls in scipy.signal: 3 s of import for every hil run
+    from .identification import IdentificationResult
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "save_model_file", "load_model_file", "read_model_file", "file_sha256"]
 
