@@ -500,3 +500,74 @@ def build_reference(urdf_path, flange_frame: str, table: dict, period_s: float) 
         approach_end_index=int(n_app),
         info=info,
     )
+
+
+# ------------------------------------------------------------------------------------------------
+# After a fault reset mid-run
+
+
+def rerun_reference(reference: Reference, q_from, table: dict) -> Reference:
+    """The reference a run resumes on after a fault reset: from the measured pose ``q_from`` (at
+    rest: the drives were stopped and braked) a ruckig approach to the curve's start pose under the
+    approach limits of ``table`` ([trajectory]), the settle hold of the original, and the whole
+    curve again; its sample 0 is the first cycle after the re-enable (see :class:`ShiftedReference`).
+
+    Run again from its start rather than joined where it stopped: the tracking errors of the rerun
+    curve are then those of a whole curve, comparable with an undisturbed run's."""
+    h, n = reference.period_s, reference.n_joints
+    start = reference.curve_start_index
+    q_c0 = reference.q_rad[start]
+    qa, qda, qdda, t_app = _approach(np.asarray(q_from, dtype=float), q_c0, table, h, n)
+    n_app = qa.shape[0] - 1
+    k_curve = n_app + (start - reference.approach_end_index)  # the original's settle samples
+    curve = slice(start, None)
+    n_total = k_curve + (reference.n_samples - start)
+    q_all = np.empty((n_total, n))
+    qd_all = np.zeros((n_total, n))
+    qdd_all = np.zeros((n_total, n))
+    q_all[:n_app], qd_all[:n_app], qdd_all[:n_app] = qa[:n_app], qda[:n_app], qdda[:n_app]
+    q_all[n_app:k_curve] = q_c0
+    q_all[k_curve:], qd_all[k_curve:], qdd_all[k_curve:] = (
+        reference.q_rad[curve],
+        reference.qd_rad_s[curve],
+        reference.qdd_rad_s2[curve],
+    )
+    position = np.full((n_total, 3), np.nan)  # no FK for the re-approach (plots only)
+    position[n_app:k_curve] = reference.position_m[start]
+    position[k_curve:] = reference.position_m[curve]
+    return Reference(
+        t_s=np.arange(n_total) * h,
+        q_rad=q_all,
+        qd_rad_s=qd_all,
+        qdd_rad_s2=qdd_all,
+        curve_start_index=k_curve,
+        position_m=position,
+        period_s=h,
+        n_joints=n,
+        curve_end_index=n_total - 1,
+        approach_end_index=n_app,
+        info={"approach_duration_s": t_app},
+    )
+
+
+@dataclass
+class ShiftedReference:
+    """``base`` on the loop's grid from tick ``offset`` on: sample(k) = base.sample(k − offset);
+    its indices (curve start and end) are grid ticks, as a run's log counts them."""
+
+    base: Reference
+    offset: int
+
+    def __post_init__(self) -> None:
+        self.t_s = np.arange(self.offset + self.base.n_samples) * self.base.period_s
+        self.curve_start_index = self.offset + self.base.curve_start_index
+        self.curve_end_index = self.offset + self.base.curve_end_index
+        self.approach_end_index = self.offset + self.base.approach_end_index
+        self.period_s, self.n_joints = self.base.period_s, self.base.n_joints
+
+    @property
+    def n_samples(self) -> int:
+        return self.t_s.shape[0]
+
+    def sample(self, k: int):
+        return self.base.sample(k - self.offset)

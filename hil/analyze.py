@@ -21,7 +21,7 @@ import numpy as np
 
 from hil.cyclelog import CycleLog, CycleLogError, read_cycle_log, show_value
 from hil.stats import format_timing_summary, percentiles, text_histogram, timing_summary
-from hil.timeline import fault_timeline, format_timeline
+from hil.timeline import fault_timeline, format_timeline, recoveries
 
 MAX_PERIOD_S = 1.0
 
@@ -83,9 +83,25 @@ def period_ns(log: CycleLog) -> int:
 def curve_window(log: CycleLog) -> np.ndarray:
     """Boolean mask of the records in the curve phase (by cycle index, so skipped ticks in a
     real-time log do not shift the window). No window in the header: every record."""
+    return curve_window_and_cover(log)[0]
+
+
+def curve_window_and_cover(log: CycleLog) -> tuple[np.ndarray, str]:
+    """:func:`curve_window` and what it covers. After a mid-run fault reset the run resumed on the
+    curve run again (hil/runner.py): the window is then the curve's length of ticks before the
+    log's last one, if they all follow the last resume; else the header's window up to the fault."""
     cycle = log["cycle"]
     start = log.metadata.get("curve_start_index")
     end = log.metadata.get("curve_end_index")
+    resumed = [r["resumed"] for r in recoveries(log)]
+    if resumed and isinstance(start, int) and isinstance(end, int) and 0 <= start < end:
+        last = int(cycle[-1])
+        if resumed[-1] is not None and last - (end - start) >= int(cycle[resumed[-1]]):
+            mask = (cycle >= last - (end - start)) & (cycle < last)
+            return mask, f"the curve run again after fault reset {len(resumed)}"
+        fault = fault_timeline(log)["detected_cycle"]
+        stop = end if fault is None else min(end, fault)
+        return (cycle >= start) & (cycle < stop), "the curve up to the first fault"
     mask = np.ones(len(log), dtype=bool)
     if isinstance(start, int) and start >= 0:
         mask &= cycle >= start
@@ -93,12 +109,11 @@ def curve_window(log: CycleLog) -> np.ndarray:
         mask &= cycle < end
     if not mask.any():
         mask[:] = True
-    return mask
+    return mask, "the curve"
 
 
 def tracking_summary(log: CycleLog) -> dict:
     """Per-joint tracking errors (deg) over the curve window, peak |τ| (N·m) and |d̂| (rad/s²)."""
-    mask = curve_window(log)
     if len(log) == 0:
         n = log.n_joints
         nan = [math.nan] * n
@@ -111,13 +126,16 @@ def tracking_summary(log: CycleLog) -> dict:
             "max_abs_tau_nm": nan,
             "max_abs_d_hat": nan,
             "window": [None, None],
+            "covers": "the curve",
         }
+    mask, covers = curve_window_and_cover(log)
     error = np.rad2deg(log["q_d"][mask] - log["q"][mask])
     rmse = np.sqrt(np.mean(error**2, axis=0))
     cycles = log["cycle"][mask]
     return {
         "records": int(mask.sum()),
         "window": [int(cycles[0]), int(cycles[-1])],
+        "covers": covers,
         "rmse_deg": rmse.tolist(),
         "mean_abs_deg": np.mean(np.abs(error), axis=0).tolist(),
         "max_abs_deg": np.max(np.abs(error), axis=0).tolist(),
@@ -222,7 +240,8 @@ def format_report(result: dict, log: CycleLog) -> str:
     window = tr["window"]
     lines += [
         "",
-        f"tracking error q_d − q over the curve (cycles {window[0]}..{window[1]}, {tr['records']} records):",
+        f"tracking error q_d − q over {tr.get('covers', 'the curve')} (cycles {window[0]}..{window[1]}, "
+        f"{tr['records']} records):",
         f"{'':<13}" + "".join(f"{str(name)[:10]:>11}" for name in joints) + f"{'mean':>11}",
     ]
     for label, key, fmt in (

@@ -252,6 +252,9 @@ def cmd_run(args) -> int:
                     "wall_s": result.wall_s,
                     "dropped_records": result.dropped_records,
                     "notes": result.notes,
+                    "fault_resets": result.fault_resets,
+                    "tracking_window": list(result.tracking_window),
+                    "tracking_covers": result.tracking_covers,
                 }
             )
         )
@@ -265,7 +268,10 @@ def cmd_run(args) -> int:
         f"{result.controller}, {payload}, model {result.model}: {result.cycles} cycles in "
         f"{result.wall_s:.1f} s"
     )
-    print("tracking error over the curve (q_d − q):")
+    if result.fault_resets:
+        print(f"fault resets: {result.fault_resets} (drive faulted mid-run, reset, enabled again, resumed)")
+    first, end = result.tracking_window
+    print(f"tracking error over {result.tracking_covers}, cycles {first}..{end - 1} (q_d − q):")
     print(_format_errors(result))
     print(f"log: {result.log_path}  (hil analyze {result.log_path})")
     if result.mcap_path is not None:

@@ -57,6 +57,7 @@ from typing import Protocol
 import numpy as np
 
 from controller.cia402_master import DISABLE_VOLTAGE, QUICK_STOP, check_enabled
+from controller.trajectory import ShiftedReference
 from hil.clock import DeadlineClock
 from hil.config import CLOCKS, CycleOptions, Scenario
 from hil.console import as_console
@@ -81,6 +82,22 @@ class Session(Protocol):
     scaling: DriveScaling
     rx: np.ndarray
     tx: np.ndarray
+
+
+class FaultRecovery(Protocol):
+    """The bounded automatic fault reset mid-run ([faults].resettable_codes, max_fault_resets),
+    what the runner gives :func:`track`: the policy, the enable sequence, the reference to resume on."""
+
+    def refusal(self, tx: np.ndarray) -> str | None:
+        """None if the drives' faults in ``tx`` may be reset now; else what to add to the error."""
+
+    def rerun(self, q_rad: np.ndarray):
+        """The reference to resume on from the measured pose (at rest), its sample 0 the first
+        cycle after the re-enable (controller.trajectory.rerun_reference)."""
+
+    def enable(self, tx: np.ndarray, wait, on_cycle) -> np.ndarray:
+        """Fault reset and enable sequence, ``wait()`` pacing and ``on_cycle(tx, missed)`` seeing
+        each cycle; returns the last inputs. Raises DriveFault as the start-up enable does."""
 
 
 class BusLost(LinkLost):
@@ -114,6 +131,8 @@ class LoopStats:
     wall_s: float = 0.0
     settings: list = field(default_factory=list)  # hilbase.rt.RtSetting, realtime only
     stopped_by: str = ""  # why the loop ended early (the fault), "" when it ran to the end
+    fault_resets: int = 0  # mid-run recoveries: reaction, fault reset, re-enable, resumed
+    resumed_at: list = field(default_factory=list)  # grid tick of each resume (the rerun's tick 0)
 
     @property
     def overrun_fraction(self) -> float:
@@ -238,6 +257,7 @@ def track(
     options: CycleOptions | None = None,
     bring_up=None,
     reaction: str = "quick_stop",
+    recovery: FaultRecovery | None = None,
 ) -> LoopStats:
     """The cyclic loop: measure, compute, send, log — one reference sample per cycle.
 
@@ -246,7 +266,9 @@ def track(
     once the process is prepared, right before the first cycle (open the link, enable the drives).
     A drive leaving Operation enabled (DriveFault), a lost bus (BusLost) or an interrupt ends the
     loop after :func:`react` has stopped every drive (``reaction``: quick_stop | disable); the cause
-    is re-raised, ``stats.stopped_by`` names it.
+    is re-raised, ``stats.stopped_by`` names it. With ``recovery``, a drive fault it allows is
+    reacted to the same way, then reset, every drive enabled again and the loop resumed on the
+    reference ``recovery.rerun`` gives (:func:`recover`); ``stats.fault_resets`` counts them.
     """
     mode = session_clock(session, clock)
     opts = options if options is not None else session.scenario.cycle
@@ -268,7 +290,19 @@ def track(
         loop = _Loop(session, law, reference, writer, opts, mode, stats, console, progress, steps)
         started = time.monotonic_ns()
         try:
-            loop.run()
+            while True:
+                try:
+                    loop.run()
+                    break
+                except DriveFault as fault:
+                    if recovery is None:
+                        raise
+                    refusal = recovery.refusal(session.tx)
+                    if refusal is not None:
+                        if refusal:
+                            fault.args = (f"{fault}; {refusal}",)
+                        raise
+                    recover(loop, recovery, reaction)
         except (DriveFault, LinkError, DeadlineLost, FollowingError, KeyboardInterrupt) as stop:
             stats.stopped_by = _describe(stop)
             if not isinstance(stop, LinkLost) or isinstance(stop, BusLost):
@@ -378,7 +412,7 @@ class _Loop:
         following_limit_sq, error_rad = self.following_limit_rad**2, np.zeros(len(counts_per_rad))
         subtract = np.subtract
         law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
-        if realtime:
+        if realtime and not self.clock.started:  # resumed after a fault reset: the same grid
             self.clock.start()
         while self.k < steps:
             # wait
@@ -617,24 +651,7 @@ def react(loop: _Loop, reaction: str = "quick_stop") -> None:
     if not session.link.is_open:
         return
     loop.finish()
-    record = _Record(loop.writer)
-    counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
-    zero = np.zeros(len(session.rx))
-    q_hold = loop.reference.sample(max(0, min(loop.k, loop.steps - 1)))[0]
-
-    def log_cycle(tx, missed):
-        t0 = time.monotonic_ns()
-        q, qd = tx["position"] / counts_per_rad, tx["velocity"] / counts_per_rad
-        rx = session.rx
-        record.fill(
-            loop.k * loop.period_s, loop.k, q, qd, q_hold, zero, zero, zero, zero, rx, rx["target_torque"], tx
-        )
-        record.timing(0, 0, 0, 0, 0, missed)
-        record.finish(time.monotonic_ns() - t0, False)
-        loop.stats.cycles += 1
-        loop.stats.frames_missed += missed > 0
-        loop.k += 1
-
+    log_cycle = _held_cycle_logger(loop)
     wait = loop.clock.wait if loop.clock is not None else None
     session.tx = stop_drives(
         session.link,
@@ -645,4 +662,57 @@ def react(loop: _Loop, reaction: str = "quick_stop") -> None:
         loop.opts.max_missed_frames,
         wait,
         log_cycle,
+    )
+
+
+def _held_cycle_logger(loop: _Loop):
+    """``on_cycle(tx, missed)`` for the cycles the master runs outside the law (reaction, fault
+    reset, re-enable): each logged like the others, on the next grid tick, the reference held
+    where the loop stopped, the torque the drives were sent."""
+    session = loop.session
+    record = _Record(loop.writer)
+    counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
+    nm_per_permille = np.array(session.scaling.nm_per_permille, dtype=np.float64)
+    zero = np.zeros(len(session.rx))
+    q_hold = loop.reference.sample(max(0, min(loop.k, loop.steps - 1)))[0]
+
+    def log_cycle(tx, missed):
+        t0 = time.monotonic_ns()
+        q, qd = tx["position"] / counts_per_rad, tx["velocity"] / counts_per_rad
+        rx = session.rx
+        tau = rx["target_torque"] * nm_per_permille
+        record.fill(
+            loop.k * loop.period_s, loop.k, q, qd, q_hold, zero, zero, tau, zero, rx, rx["target_torque"], tx
+        )
+        record.timing(0, 0, 0, 0, 0, missed)
+        record.finish(time.monotonic_ns() - t0, False)
+        loop.stats.cycles += 1
+        loop.stats.frames_missed += missed > 0
+        loop.k += 1
+
+    return log_cycle
+
+
+def recover(loop: _Loop, recovery: FaultRecovery, reaction: str = "quick_stop") -> None:
+    """A drive fault the policy allows to reset, mid-run: the reaction to every drive (quick stop,
+    then disable: every brake holds), the resume reference computed from the measured pose while
+    the brakes hold (a few ms without a frame, inside any watchdog), the fault reset and the enable
+    sequence of every drive, then the loop goes on with that reference from the next grid tick.
+    Every cycle is logged. A fault that recurs beyond the bound raises DriveFault from the enable."""
+    session = loop.session
+    react(loop, reaction)
+    if not session.link.is_open:
+        raise LinkLost("the link closed during the fault reaction")
+    counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
+    rerun = recovery.rerun(session.tx["position"] / counts_per_rad)
+    wait = loop.clock.wait if loop.clock is not None else None
+    session.tx = recovery.enable(session.tx, wait, _held_cycle_logger(loop))
+    loop.stats.fault_resets += 1
+    loop.stats.resumed_at.append(loop.k)
+    loop.reference = ShiftedReference(rerun, loop.k)
+    loop.steps = loop.k + rerun.n_samples
+    loop.missed = 0
+    loop.console.note(
+        f"fault reset {loop.stats.fault_resets}: every drive enabled again; resumed at cycle {loop.k} "
+        f"on a re-approach to the curve's start and the curve again ({rerun.n_samples} cycles)"
     )

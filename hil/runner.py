@@ -23,10 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from controller.cia402_master import SHUTDOWN, EnableSequence
+from controller.cia402_master import SHUTDOWN, EnableSequence, ResetBudget, reset_refusal
 from controller.laws import make_law
 from controller.model import RigidBodyModel
-from controller.trajectory import Reference, build_reference
+from controller.trajectory import Reference, ShiftedReference, build_reference, rerun_reference
 from hil.config import FaultOptions, Scenario
 from hil.cyclelog import CycleLogWriter
 from hil.cyclic import BusLost, stop_drives, track
@@ -57,6 +57,9 @@ class RunResult:
     notes: list[str] = field(default_factory=list)
     live_url: str | None = None
     mcap_path: Path | None = None
+    fault_resets: int = 0  # mid-run recoveries (reaction, fault reset, re-enable, resumed)
+    tracking_window: tuple[int, int] = (0, 0)  # grid ticks [first, end) the tracking errors cover
+    tracking_covers: str = "the curve"
 
     @property
     def mean_rmse_deg(self) -> float:
@@ -253,20 +256,34 @@ def read_scaling(link) -> DriveScaling:
     return DriveScaling.from_lists(rated, gear, counts, max_torque)
 
 
+def reset_budget(n_drives: int, faults: FaultOptions) -> ResetBudget:
+    """The run's automatic fault resets: [faults].max_fault_resets per drive for the whole run."""
+    return ResetBudget(n_drives, faults.max_fault_resets, faults.resettable_codes)
+
+
 def enable_drives(
-    link, rx: np.ndarray, tx: np.ndarray, hold_torque, faults: FaultOptions | None = None
+    link,
+    rx: np.ndarray,
+    tx: np.ndarray,
+    hold_torque,
+    faults: FaultOptions | None = None,
+    budget: ResetBudget | None = None,
+    wait=None,
+    on_cycle=None,
+    stale_reset: bool = True,
 ) -> np.ndarray:
     """Run the enable sequence cycle by cycle; while the brakes open, command hold_torque(tx).
 
-    A fault the drives report when this master first sees them is left from before (a previous
-    master, a power-up) and is reset once, with a warning naming it; a fault that arises during
-    the enable ends the run (DriveFault), unless its 0x603F code is in [faults].resettable_codes
-    (then up to [faults].max_fault_resets resets)."""
+    A fault the drives report when this master first sees them (``stale_reset``) is left from
+    before (a previous master, a power-up) and is reset once, with a warning naming it; a fault
+    that arises during the enable ends the run (DriveFault), unless its 0x603F code is in
+    [faults].resettable_codes (then as ``budget``, default a fresh one of [faults], allows).
+    ``wait()`` paces the cycles, ``on_cycle(tx, missed)`` sees each (the mid-run re-enable)."""
     faults = faults or FaultOptions()
     stale = [
         (j, int(tx["error_code"][j]))
         for j in range(link.n_drives)
-        if cia402.state_from_statusword(int(tx["statusword"][j])) == cia402.State.FAULT
+        if stale_reset and cia402.state_from_statusword(int(tx["statusword"][j])) == cia402.State.FAULT
     ]
     for j, code in stale:
         print(
@@ -277,18 +294,23 @@ def enable_drives(
     sequence = EnableSequence(
         link.n_drives,
         timeout_cycles=ENABLE_TIMEOUT_CYCLES,
-        max_fault_resets=faults.max_fault_resets,
-        resettable_codes=faults.resettable_codes,
         stale_faults=[j for j, _ in stale],
+        budget=budget if budget is not None else reset_budget(link.n_drives, faults),
     )
     while not EnableSequence.done(tx["statusword"]):
         rx["controlword"] = sequence.controlwords(tx["statusword"], tx["error_code"])
         rx["target_torque"] = hold_torque(tx)
+        if wait is not None:
+            wait()
         tx = link.exchange(rx)
+        if on_cycle is not None:
+            on_cycle(tx, 0)
     return tx
 
 
-def tracking_errors(log, reference: Reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def tracking_errors(
+    log, reference: Reference | ShiftedReference
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """RMSE, mean |e| and max |e| per joint in degrees over the curve phase's cycles (selected by
     their grid tick, not their place in the log: a real-time log has no record for a skipped tick)."""
     start = reference.curve_start_index
@@ -339,13 +361,50 @@ class CyclicBringUp:
 
     def enable(self, hold_torque_nm) -> None:
         """Enable every drive; while the brakes open, command hold_torque_nm(q) (e.g. gravity)."""
+        self.hold_torque_nm = hold_torque_nm
+        self.reset_budget = reset_budget(self.n, self.scenario.faults)  # shared with mid-run resets
+        self.tx = enable_drives(
+            self.link, self.rx, self.tx, self._hold_permille, self.scenario.faults, self.reset_budget
+        )
 
-        def hold(tx):
-            return self.scaling.torque_to_permille(
-                hold_torque_nm(self.scaling.counts_to_position(tx["position"]))
-            )
+    def _hold_permille(self, tx: np.ndarray) -> np.ndarray:
+        return self.scaling.torque_to_permille(
+            self.hold_torque_nm(self.scaling.counts_to_position(tx["position"]))
+        )
 
-        self.tx = enable_drives(self.link, self.rx, self.tx, hold, self.scenario.faults)
+
+class ResetAndResume:
+    """The mid-run fault recovery of a session (hil.cyclic.FaultRecovery): a fault whose 0x603F
+    code is in [faults].resettable_codes is reset while the run's budget lasts
+    ([faults].max_fault_resets per drive, the start-up enable's resets included), every drive is
+    enabled again through the start-up's enable sequence (hold torque as then), and the run resumes
+    on a ruckig re-approach from the measured pose to the curve's start, the settle, and the whole
+    curve again (controller.trajectory.rerun_reference)."""
+
+    def __init__(self, session: CyclicBringUp, reference: Reference, trajectory: dict) -> None:
+        self.session, self.reference, self.trajectory = session, reference, trajectory
+        self.resumed: Reference | None = None  # the reference of the last resume
+
+    def refusal(self, tx: np.ndarray) -> str | None:
+        return reset_refusal(tx["statusword"], tx["error_code"], self.session.reset_budget)
+
+    def rerun(self, q_rad: np.ndarray) -> Reference:
+        self.resumed = rerun_reference(self.reference, q_rad, self.trajectory)
+        return self.resumed
+
+    def enable(self, tx: np.ndarray, wait, on_cycle) -> np.ndarray:
+        session = self.session
+        return enable_drives(
+            session.link,
+            session.rx,
+            tx,
+            session._hold_permille,
+            session.scenario.faults,
+            session.reset_budget,
+            wait,
+            on_cycle,
+            stale_reset=False,
+        )
 
 
 class DriveSession(CyclicBringUp):
@@ -558,9 +617,12 @@ def run_experiment(
                 faults=faults,
                 fault_log=fault_log_path(log_path),
             )
+            recovery = (
+                ResetAndResume(session, reference, trajectory) if scenario.faults.max_fault_resets else None
+            )
             try:
                 with session:
-                    track(
+                    stats = track(
                         session,
                         law,
                         reference,
@@ -568,6 +630,7 @@ def run_experiment(
                         progress,
                         bring_up=lambda: session.start(model.gravity),
                         reaction=scenario.faults.reaction,
+                        recovery=recovery,
                     )
             finally:
                 _note_loop_start(fault_log_path(log_path), session, clock or scenario.cycle.clock)
@@ -583,7 +646,17 @@ def run_experiment(
     from hil.cyclelog import read_cycle_log
 
     log = read_cycle_log(log_path)
-    rmse, mean_abs, max_abs = tracking_errors(log, reference)
+    covers = "the curve"
+    tracked: Reference | ShiftedReference = reference
+    if stats.resumed_at and recovery is not None and recovery.resumed is not None:
+        # the curve run again after the last fault reset: the log's cycles before are not in it
+        tracked = ShiftedReference(recovery.resumed, stats.resumed_at[-1])
+        covers = (
+            f"the curve run again after fault reset {stats.fault_resets} (resumed at cycle "
+            f"{stats.resumed_at[-1]})"
+        )
+    rmse, mean_abs, max_abs = tracking_errors(log, tracked)
+    end = tracked.curve_end_index
     return RunResult(
         controller,
         payload_kg,
@@ -598,6 +671,9 @@ def run_experiment(
         session.notes,
         live_server.url if live_server is not None else None,
         Path(mcap_path) if mcap_path is not None else None,
+        stats.fault_resets,
+        (tracked.curve_start_index, end if end >= 0 else len(tracked.t_s) + end),
+        covers,
     )
 
 

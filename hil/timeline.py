@@ -18,6 +18,36 @@ from transport.errors import error_text
 
 QUICK_STOP = cia402.CONTROLWORD_FOR[cia402.Command.QUICK_STOP]
 DISABLE_VOLTAGE = cia402.CONTROLWORD_FOR[cia402.Command.DISABLE_VOLTAGE]
+FAULT_RESET_BIT = 0x0080  # controlword bit 7: its rising edge resets a fault
+
+
+def _runs(mask) -> list[tuple[int, int]]:
+    """[start, end) row ranges where ``mask`` (1-D, bool) holds."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], np.asarray(mask, dtype=np.int8), [0]))))
+    return list(zip(edges[0::2].tolist(), edges[1::2].tolist()))
+
+
+def _left_enabled(log: CycleLog) -> np.ndarray:
+    mask, value = cia402.STATUSWORD_PATTERN[cia402.State.OPERATION_ENABLED]
+    return np.asarray((log["statusword"] & mask) != value)
+
+
+def recoveries(log: CycleLog) -> list[dict]:
+    """The mid-run fault resets in the log: each ``{"reset": row, "resumed": row or None}``, the
+    first row whose controlword resets a fault, and the row after the first one after it with
+    every drive in Operation enabled again (the loop's first cycle; None if it never resumed).
+    The enable at start-up is not logged, so every reset in a log is a mid-run one."""
+    if not len(log):
+        return []
+    all_enabled = np.asarray(~_left_enabled(log).any(axis=1))
+    out = []
+    for start, _ in _runs((log["controlword"] & FAULT_RESET_BIT).any(axis=1)):
+        after = np.flatnonzero(all_enabled[start:])
+        resumed = start + int(after[0]) + 1 if len(after) else None
+        out.append(
+            {"reset": start, "resumed": resumed if resumed is not None and resumed < len(log) else None}
+        )
+    return out
 
 
 def read_injected(fault_log) -> list[dict]:
@@ -64,15 +94,15 @@ def _state_name(statusword: int) -> str:
 
 def fault_timeline(log: CycleLog, injected: list[dict] | None = None) -> dict:
     """``{"events": [...], "final_states": [...], "detected_cycle", "reaction_cycles"}``; each event
-    ``{"cycle", "kind", "what"}``, kinds: injected, frames_missed, drive_fault, reaction."""
+    ``{"cycle", "kind", "what"}``, kinds: injected, frames_missed, drive_fault, reaction, reset,
+    resumed (a bounded automatic fault reset mid-run)."""
     events: list[dict] = []
     out: dict = {"events": events, "final_states": [], "detected_cycle": None, "reaction_cycles": 0}
     if not len(log):
         return out
     cycles = log["cycle"]
     status = log["statusword"]
-    enabled_mask, enabled_value = cia402.STATUSWORD_PATTERN[cia402.State.OPERATION_ENABLED]
-    left = (status & enabled_mask) != enabled_value
+    left = _left_enabled(log)
     names = log.records.dtype.names or ()
     missed = log["frames_missed"] if "frames_missed" in names else np.zeros(len(log), int)
     for item in injected or ():
@@ -84,10 +114,12 @@ def fault_timeline(log: CycleLog, injected: list[dict] | None = None) -> dict:
         events.append(
             {"cycle": int(cycles[i]), "kind": "frames_missed", "what": f"{length} cycle(s) without an answer"}
         )
-    rows = np.flatnonzero(left.any(axis=1))
-    if len(rows):
-        first = int(rows[0])
-        out["detected_cycle"] = int(cycles[first])
+    # each time a drive leaves Operation enabled while every drive was in it (a fault after a
+    # resume is a new one; the reaction and the re-enable are not)
+    onsets = [start for start, _ in _runs(left.any(axis=1))]
+    if onsets:
+        out["detected_cycle"] = int(cycles[onsets[0]])
+    for first in onsets:
         for j in np.flatnonzero(left[first]):
             code = int(log["error_code"][first, j])
             events.append(
@@ -99,19 +131,35 @@ def fault_timeline(log: CycleLog, injected: list[dict] | None = None) -> dict:
                 }
             )
     words = log["controlword"]
-    reacting = np.flatnonzero(np.isin(words, (QUICK_STOP, DISABLE_VOLTAGE)).all(axis=1))
-    if len(reacting):
-        out["reaction_cycles"] = len(reacting)
-        for word, name in ((QUICK_STOP, "quick stop"), (DISABLE_VOLTAGE, "disable voltage")):
-            rows_word = reacting[(words[reacting, 0] == word)]
-            if len(rows_word):
-                events.append(
-                    {
-                        "cycle": int(cycles[rows_word[0]]),
-                        "kind": "reaction",
-                        "what": f"{name} to every drive ({len(rows_word)} cycles)",
-                    }
-                )
+    for word, name in ((QUICK_STOP, "quick stop"), (DISABLE_VOLTAGE, "disable voltage")):
+        for start, end in _runs((words == word).all(axis=1)):
+            out["reaction_cycles"] += end - start
+            events.append(
+                {
+                    "cycle": int(cycles[start]),
+                    "kind": "reaction",
+                    "what": f"{name} to every drive ({end - start} cycles)",
+                }
+            )
+    for recovery in recoveries(log):
+        row = recovery["reset"]
+        for j in np.flatnonzero(words[row] & FAULT_RESET_BIT):
+            code = int(log["error_code"][max(row - 1, 0), j])  # the row's answer has it cleared
+            events.append(
+                {
+                    "cycle": int(cycles[row]),
+                    "kind": "reset",
+                    "what": f"fault reset of drive {j}, error code 0x{code:04X} ({error_text(code)})",
+                }
+            )
+        if recovery["resumed"] is not None:
+            events.append(
+                {
+                    "cycle": int(cycles[recovery["resumed"]]),
+                    "kind": "resumed",
+                    "what": "every drive in Operation enabled again; the loop resumed",
+                }
+            )
     out["final_states"] = [
         {"drive": j, "state": _state_name(int(s)), "error_code": int(e)}
         for j, (s, e) in enumerate(zip(status[-1], log["error_code"][-1]))

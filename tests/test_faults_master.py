@@ -465,3 +465,119 @@ def test_fault_matrix(tmp_path, clock, spec, exit_code, bound_cycles):
         if clock == "lockstep":
             first = int(np.flatnonzero(missed)[0])
             assert int(records["cycle"][first]) - injected[0]["cycle"] <= 1
+
+
+# ---------------------------------------------------- bounded automatic fault reset, mid-run
+def test_the_reset_budget_is_per_drive_for_the_whole_run_and_shared_by_every_enable():
+    from controller.cia402_master import ResetBudget, reset_refusal
+
+    fault = cia402.statusword_for(cia402.State.FAULT)
+    enabled = cia402.statusword_for(cia402.State.OPERATION_ENABLED)
+    budget = ResetBudget(2, max_fault_resets=1, resettable_codes=[0x4310])
+    words, codes = np.array([enabled, fault]), np.array([0, 0x4310])
+    assert reset_refusal(words, codes, budget) is None  # listed, one reset left
+    assert reset_refusal(words, np.array([0, 0x2310]), budget) == ""  # not listed: as before
+    assert reset_refusal(np.array([fault, enabled]), np.array([0x4310, 0]), budget) is None
+    # the mid-run re-enable spends it; a recurrence in a later enable finds it spent
+    first = EnableSequence(2, budget=budget)
+    assert list(first.controlwords(words, codes)) == [0x000F, 0x0000]
+    assert first.controlwords(words, codes)[1] == 0x0080 and budget.total == 1
+    again = EnableSequence(2, budget=budget)
+    again.controlwords(np.array([enabled, cia402.statusword_for(cia402.State.SWITCH_ON_DISABLED)]), codes)
+    with pytest.raises(DriveFault, match=r"after 1 resets .*max_fault_resets = 1"):
+        again.controlwords(words, codes)
+    assert "max_fault_resets = 1" in reset_refusal(words, codes, budget)
+    # another drive has its own count
+    assert reset_refusal(np.array([fault, enabled]), np.array([0x4310, 0]), budget) is None
+
+
+def test_the_rerun_reference_re_approaches_the_curve_start_and_runs_the_whole_curve():
+    from controller.trajectory import ShiftedReference, build_reference, rerun_reference
+
+    scenario = load_scenario(REPO / "configs" / "default.toml")
+    table = dict(scenario.section("trajectory"), laps=1, period_s=2.0, ramp_s=0.4, settle_s=0.1)
+    ref = build_reference(scenario.urdf_path, scenario.flange_frame, table, scenario.period_s)
+    start = ref.curve_start_index
+    q_from = ref.q_rad[start + 700] + 0.02  # stopped and braked somewhere on the curve
+    rerun = rerun_reference(ref, q_from, table)
+    assert np.array_equal(rerun.q_rad[0], q_from) and not rerun.qd_rad_s[0].any()
+    assert rerun.approach_end_index > 0
+    assert np.array_equal(rerun.q_rad[rerun.approach_end_index], ref.q_rad[start])
+    assert rerun.curve_start_index - rerun.approach_end_index == start - ref.approach_end_index
+    assert np.array_equal(rerun.q_rad[rerun.curve_start_index :], ref.q_rad[start:])
+    assert np.array_equal(rerun.qd_rad_s[rerun.curve_start_index :], ref.qd_rad_s[start:])
+    shifted = ShiftedReference(rerun, 5000)
+    assert shifted.curve_start_index == 5000 + rerun.curve_start_index
+    assert shifted.curve_end_index == shifted.n_samples - 1 == 5000 + rerun.n_samples - 1
+    assert np.array_equal(shifted.sample(5000 + 17)[0], rerun.q_rad[17])
+
+
+RESETTABLE = "[faults]\nresettable_codes = [0x4310]\nmax_fault_resets = {resets}\n"
+TEMPERATURE = "drive_fault:joint=3,code=0x4310,at=1s"  # one cycle: a reset clears it
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "resets, specs, exit_code, says",
+    [
+        (1, [TEMPERATURE], 0, None),
+        (0, [TEMPERATURE], 3, "drive left Operation enabled (now fault), drive 2"),
+        # persistent: the emulator faults the drive again after each reset, until the bound
+        (2, ["drive_fault:joint=3,code=0x4310,at=1s,for=20s"], 3, "after 2 resets of this drive"),
+        # a second one-shot fault of the same drive after the bound is spent
+        (1, [TEMPERATURE, "drive_fault:joint=3,code=0x4310,at=3s"], 3, "not reset: drive 2 was reset 1"),
+    ],
+)
+def test_a_resettable_drive_fault_mid_run_is_reset_within_its_bound(tmp_path, resets, specs, exit_code, says):
+    """Before: any drive fault mid-run ended the run (exit 3), listed or not. Now a listed code is
+    reacted to (quick stop, disable: brakes on), reset, every drive enabled again and the run
+    resumed on a re-approach and the whole curve; beyond [faults].max_fault_resets, exit 3."""
+    import json
+
+    from hil.analyze import tracking_summary
+    from hil.timeline import fault_timeline, read_injected
+
+    config = short_config(tmp_path, extra=RESETTABLE.format(resets=resets))
+    log = tmp_path / "r.cyclelog"
+    faults = [arg for spec in specs for arg in ("--fault", spec)]
+    run = hil("run", config, "--clock", "lockstep", *faults, "--log", log, "--json")
+    out, stderr = run.communicate(timeout=300)
+    assert run.returncode == exit_code, stderr
+    records = read_cycle_log(log)
+    assert records.footer is not None
+    # every cycle is in the log, reaction and recovery ones too: one record per grid tick
+    assert np.array_equal(records["cycle"], np.arange(len(records)))
+    events = fault_timeline(records, read_injected(f"{log}.faults.jsonl"))["events"]
+    kinds = [e["kind"] for e in events]
+    # the emulator's ground truth: what it injected and when it cleared it
+    truth = [json.loads(x) for x in Path(f"{log}.faults.jsonl").read_text().splitlines()]
+    injected = [t for t in truth if t["event"] == "inject" and t.get("phase") != "warning"]
+    assert [t["spec"] for t in injected] == specs
+    if exit_code == 0:
+        result = json.loads(out)
+        assert result["fault_resets"] == 1
+        assert kinds.count("reset") == 1 and kinds.count("resumed") == 1, events
+        reset = next(e for e in events if e["kind"] == "reset")
+        assert "drive 2, error code 0x4310" in reset["what"]
+        assert any(t["event"] == "clear" and t["spec"] == TEMPERATURE for t in truth)
+        resumed = next(e["cycle"] for e in events if e["kind"] == "resumed")
+        assert "run again" in result["tracking_covers"] and f"cycle {resumed}" in result["tracking_covers"]
+        first, end = result["tracking_window"]
+        assert resumed < first and end == len(records) - 1
+        # the reaction held the brakes before the reset: every drive disabled or in Fault
+        reaction = [e["cycle"] for e in events if e["kind"] == "reaction"]
+        assert len(reaction) == 2 and reaction[0] < reset["cycle"] < resumed
+        safe = [cia402.state_from_statusword(int(s)) for s in records["statusword"][reset["cycle"] - 1]]
+        assert all(s in (cia402.State.SWITCH_ON_DISABLED, cia402.State.FAULT) for s in safe), safe
+        # hil analyze covers the same window as hil run, and says so
+        summary = tracking_summary(records)
+        assert summary["window"] == [first, end - 1] and "run again" in summary["covers"]
+        assert np.allclose(summary["rmse_deg"], result["rmse_deg"])
+        assert max(result["max_abs_deg"]) < 1.0  # back on the curve, not just finished
+        assert "drives: ready to switch on ×6" in stderr  # the emulator's own last word
+        return
+    assert stderr.strip().splitlines()[-1].startswith("hil run: error: "), stderr
+    assert says in stderr, stderr
+    assert kinds.count("reset") == (0 if resets == 0 else resets), events
+    last = [cia402.state_from_statusword(int(s)) for s in records["statusword"][-1]]
+    assert all(s in SAFE for s in last), last
