@@ -678,6 +678,7 @@ def _held_cycle_logger(loop: _Loop):
 
     def log_cycle(tx, missed):
         t0 = time.monotonic_ns()
+        session.tx = tx  # current even if what runs these cycles raises (the reaction then sees it)
         q, qd = tx["position"] / counts_per_rad, tx["velocity"] / counts_per_rad
         rx = session.rx
         tau = rx["target_torque"] * nm_per_permille

@@ -88,3 +88,44 @@ def test_fault_matrix_over_ethercat(veth_pair, tmp_path, spec, exit_code, words)
     else:  # the log holds the last inputs that came back; the emulator said where the drives are
         assert records["frames_missed"].max() >= 1
         assert cia402.CONTROLWORD_FOR[cia402.Command.QUICK_STOP] in records["controlword"][:, 0]
+
+
+def test_a_resettable_drive_fault_is_reset_and_the_run_resumes_over_ethercat(veth_pair, tmp_path):
+    """The bounded automatic reset mid-run (tests/test_faults_master.py) through pysoem and the
+    emulated ESCs: reaction, fault reset (controlword bit 7 edge in the process data), re-enable,
+    the curve run again; exit 0 with one reset, the emulator's drives enabled until the shutdown."""
+    import json
+
+    from hil.timeline import fault_timeline
+
+    master_if, drives_if = veth_pair
+    log, injected_log = tmp_path / "r.cyclelog", tmp_path / "emulator.faults.jsonl"
+    spec = "drive_fault:joint=3,code=0x4310,at=1s"
+    config = short_config(tmp_path)
+    config.write_text(config.read_text() + "[faults]\nresettable_codes = [0x4310]\nmax_fault_resets = 1\n")
+    emulator = start_ethercat_emulator(
+        drives_if, "--clock", "lockstep", "--fault", spec, "--fault-log", str(injected_log)
+    )
+    try:
+        run = subprocess.run(
+            [sys.executable, "-m", "hil.cli", "run", str(config), "--transport", "ethercat", "--json"]
+            + ["--ifname", master_if, "--clock", "lockstep", "--log", str(log)],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=REPO,
+        )
+    finally:
+        emulator.send_signal(signal.SIGINT)
+        emulator.wait(20)
+    assert run.returncode == 0, run.stderr[-3000:]
+    result = json.loads(run.stdout)
+    assert result["fault_resets"] == 1 and "run again" in result["tracking_covers"]
+    records = read_cycle_log(log)
+    assert records.footer is not None
+    assert np.array_equal(records["cycle"], np.arange(len(records)))  # every cycle logged
+    kinds = [e["kind"] for e in fault_timeline(records)["events"]]
+    assert kinds.count("reset") == 1 and kinds.count("resumed") == 1, kinds
+    truth = [json.loads(x) for x in injected_log.read_text().splitlines()]
+    assert any(t["event"] == "clear" and t["spec"] == spec for t in truth)
+    assert max(result["max_abs_deg"]) < 1.0

@@ -567,7 +567,9 @@ def test_a_resettable_drive_fault_mid_run_is_reset_within_its_bound(tmp_path, re
         # the reaction held the brakes before the reset: every drive disabled or in Fault
         reaction = [e["cycle"] for e in events if e["kind"] == "reaction"]
         assert len(reaction) == 2 and reaction[0] < reset["cycle"] < resumed
-        safe = [cia402.state_from_statusword(int(s)) for s in records["statusword"][reset["cycle"] - 1]]
+        disabled = np.flatnonzero((records["controlword"] == 0).all(axis=1))
+        row = disabled[disabled < reset["cycle"]][-1]  # the reaction's last cycle
+        safe = [cia402.state_from_statusword(int(s)) for s in records["statusword"][row]]
         assert all(s in (cia402.State.SWITCH_ON_DISABLED, cia402.State.FAULT) for s in safe), safe
         # hil analyze covers the same window as hil run, and says so
         summary = tracking_summary(records)
@@ -581,3 +583,4 @@ def test_a_resettable_drive_fault_mid_run_is_reset_within_its_bound(tmp_path, re
     assert kinds.count("reset") == (0 if resets == 0 else resets), events
     last = [cia402.state_from_statusword(int(s)) for s in records["statusword"][-1]]
     assert all(s in SAFE for s in last), last
+    assert drives_safe_says_the_emulator(stderr), stderr
