@@ -17,11 +17,6 @@ from transport import cia402
 
 REPO = Path(__file__).resolve().parent.parent
 RUNS = int(os.environ.get("HIL_REALTIME_RUNS", "20"))
-# The EtherCAT soak is opt-in (HIL_REALTIME_SOAK=1): its start-up holds (10 of 10 runs, largest gap in
-# the second after OP 3.2-7.4 ms on the wire, once munlockall no longer followed the loop),
-# but in this shared VM's slow hours the loop skips half its ticks mid-run and a run can still end in
-# an overspeed fault (1 of 20 seen); CI would then fail on the machine, not on the start.
-SOAK = os.environ.get("HIL_REALTIME_SOAK") == "1"
 
 
 def tiny_config(tmp_path: Path) -> Path:
@@ -145,6 +140,11 @@ class WireWatch:
         self.thread.join()
         self.sock.close()
 
+    def op_and_last_frame_s(self) -> tuple[float | None, float]:
+        """Wall times of the OP request and of the master's last frame (kernel timestamps)."""
+        op = next((t for t, states in self.frames if 8 in states), None)
+        return op, self.frames[-1][0] if self.frames else 0.0
+
     def largest_gap_after_op_s(self, window_s: float = START_WINDOW_S) -> float | None:
         """The largest gap in the first `window_s` after the OP request: the bring-up (enable over
         process data, the loop's first cycles). Later gaps are the loop's skipped ticks, counted in
@@ -158,15 +158,81 @@ class WireWatch:
         return float(gaps.max()) if len(gaps) else 0.0
 
 
+def soak_config(tmp_path: Path) -> Path:
+    """The EtherCAT soak's run: the start window and a little (1.9 s of reference: the approach,
+    a quarter lap), with the skipped-tick supervisor on at its default, so a machine that does not
+    hold the cycle ends the run with exit 5 (safe, documented) rather than, after a second or two
+    at a fraction of the rate, with an overspeed fault."""
+    path = tmp_path / "soak.toml"
+    path.write_text(
+        f'base = "{REPO / "tests" / "data" / "realtime_gentle.toml"}"\n'
+        "[cycle]\nmax_skipped_fraction = 0.2\n"
+        "[trajectory]\nlaps = 0.25\nramp_s = 0.2\nsettle_s = 0.0\n"
+    )
+    return path
+
+
+class Lines:
+    """A child's output lines as they come, each with its wall time (time.time(), the clock of the
+    wire's kernel timestamps), read by a thread so the pipe never fills."""
+
+    def __init__(self, stream) -> None:
+        import threading
+
+        self.lines: list[tuple[float, str]] = []
+        self.thread = threading.Thread(target=self._run, args=(stream,), daemon=True)
+        self.thread.start()
+
+    def _run(self, stream) -> None:
+        import time
+
+        for line in stream:
+            self.lines.append((time.time(), line.rstrip()))
+
+    def between(self, start: float, end: float, word: str) -> list[str]:
+        return [line for t, line in self.lines if start <= t <= end and word in line]
+
+
+WATCHDOG_WORDS = ("0x001B", "0x8130")  # SM watchdog (AL status), drive communication error (0x603F)
+SAFE_AT_END = {
+    cia402.State.SWITCH_ON_DISABLED,
+    cia402.State.READY_TO_SWITCH_ON,  # the normal shutdown: torque off, brakes on
+    cia402.State.FAULT,
+    cia402.State.FAULT_REACTION_ACTIVE,
+}
+
+
+def judge_ethercat_run(code: int, stderr: str, log, wire_trips: list[str], gap_s: float | None) -> str | None:
+    """What is wrong with one soak run, None if nothing: the issue's "Done when" (no watchdog trip,
+    the wire gap in the start window under 10 ms), every cycle in the log, the drives safe."""
+    if code not in (0, 5):
+        return f"exit {code}: {stderr[-600:]}"
+    trips = [w for w in WATCHDOG_WORDS if w in stderr] + wire_trips
+    if trips or (log["error_code"] == 0x8130).any():
+        return f"watchdog trip: {trips or 'error code 0x8130 in the log'}"
+    if gap_s is None or gap_s >= 0.010:
+        return f"largest gap between master frames after the OP request {gap_s} s (limit 10 ms)"
+    if log.footer is None or log.dropped:
+        return f"cycle log incomplete (footer {log.footer}, {log.dropped} records dropped)"
+    if code == 0 and not enabled_throughout(log):
+        return "a drive left Operation enabled"
+    if code == 5:  # the skipped-tick supervisor's reaction: every drive stopped, brakes on
+        last = {cia402.state_from_statusword(int(s)) for s in log["statusword"][-1]}
+        if not last <= SAFE_AT_END:
+            return f"exit 5 left drives in {sorted(x.name for x in last)}"
+    return None
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(
-    not SOAK or os.geteuid() != 0,
-    reason="opt-in soak (HIL_REALTIME_SOAK=1, as root: veth pairs, raw sockets); see the comment at the top",
-)
+@pytest.mark.root
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root: veth pairs, raw sockets")
 def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_path):
     """On the wire: in the second after the OP request no gap of 10 ms between master frames (the SM
     watchdog is 100 ms; before, 100-112 ms of SDO traffic and gc followed OP), and no run trips a
-    watchdog (the drives stay enabled to the end, and the shutdown follows the loop at once)."""
+    watchdog: neither the drives' SM watchdog (AL 0x001B, which the emulator logs) while the run's
+    master sends frames, nor a drive's 0x8130. A run the skipped-tick supervisor ended (exit 5:
+    this shared VM did not hold the 1 ms cycle; the drives stopped safely) counts as finished
+    without a trip; such runs are counted and printed. Any other exit fails."""
     import signal
     import time
     import uuid
@@ -176,49 +242,30 @@ def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_p
     tag = uuid.uuid4().hex[:5]
     master_if, drives_if = f"hm{tag}", f"hd{tag}"
     create_veth(master_if, drives_if)
+    began = time.monotonic()
     emulator = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "hil.cli",
-            "emulate",
-            "--transport",
-            "ethercat",
-            "--ifname",
-            drives_if,
-            "--clock",
-            "realtime",
-        ],
+        [sys.executable, "-m", "hil.cli", "emulate", "--transport", "ethercat", "--ifname", drives_if]
+        + ["--clock", "realtime"],
         stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
         text=True,
     )
-    config, failures, gaps = tiny_config(tmp_path), [], []
+    config, failures, gaps, deadline_lost = soak_config(tmp_path), [], [], []
     try:
-        assert emulator.stdout.readline().startswith("hil emulate:")
+        assert emulator.stdout is not None
+        for line in emulator.stdout:  # its log lines share the pipe: up to the banner
+            if line.startswith("hil emulate:"):
+                break
+        said = Lines(emulator.stdout)
         time.sleep(0.5)
         for run in range(RUNS):
             watch = WireWatch(master_if)
             log_path = tmp_path / f"ecat{run}.cyclelog"
             try:
                 out = subprocess.run(
-                    [
-                        sys.executable,
-                        "-m",
-                        "hil.cli",
-                        "run",
-                        str(config),
-                        "--transport",
-                        "ethercat",
-                        "--ifname",
-                        master_if,
-                        "--clock",
-                        "realtime",
-                        "--controller",
-                        "idc",
-                        "--log",
-                        str(log_path),
-                    ],
+                    [sys.executable, "-m", "hil.cli", "run", str(config), "--transport", "ethercat"]
+                    + ["--ifname", master_if, "--clock", "realtime", "--controller", "idc"]
+                    + ["--log", str(log_path)],
                     capture_output=True,
                     text=True,
                     timeout=120,
@@ -228,17 +275,30 @@ def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_p
                 watch.close()
             gap = watch.largest_gap_after_op_s()
             gaps.append(gap)
-            if out.returncode != 0:
-                failures.append(f"run {run}: exit {out.returncode}: {out.stderr[-600:]}")
-            elif gap is None or gap >= 0.010:
-                failures.append(f"run {run}: largest gap after the OP request {gap} s")
-            elif not enabled_throughout(read_cycle_log(log_path)):
-                failures.append(f"run {run}: a drive left Operation enabled")
+            # a trip the emulator logged while this run's master was sending (after it stopped,
+            # the next 100 ms without outputs trip it by design: no master)
+            op, last = watch.op_and_last_frame_s()
+            wire_trips = said.between(op, last, "0x001B") if op is not None else []
+            if out.returncode == 5:
+                deadline_lost.append(run)
+            problem = judge_ethercat_run(
+                out.returncode, out.stderr, read_cycle_log(log_path), wire_trips, gap
+            )
+            if problem:
+                failures.append(f"run {run}: {problem}")
     finally:
         emulator.send_signal(signal.SIGINT)
         emulator.wait(20)
         remove_veth(master_if, drives_if)
-    print(f"largest gaps after OP, ms: {[round(1e3 * g, 2) for g in gaps if g is not None]}")
-    assert not failures, f"{len(failures)} of {RUNS} EtherCAT real-time starts failed:\n" + "\n".join(
-        failures
+    took_s = time.monotonic() - began
+    final = next((line for _, line in reversed(said.lines) if "drives: " in line), "")
+    states = {part.rsplit(" ×", 1)[0] for part in final.split("drives: ", 1)[-1].split(", ")}
+    seen = [round(1e3 * g, 2) for g in gaps if g is not None]
+    print(
+        f"EtherCAT soak: {RUNS} runs in {took_s:.0f} s; largest gap after OP {min(seen, default=0)}-"
+        f"{max(seen, default=0)} ms (each run: {seen}); ended by the skipped-tick supervisor (exit 5): "
+        f"{len(deadline_lost)} {deadline_lost}; emulator at the end: {final.split('drives: ', 1)[-1]}"
     )
+    if not {s.upper().replace(" ", "_") for s in states} <= {s.name for s in SAFE_AT_END}:
+        failures.append(f"the emulator's drives at the end: {final}")
+    assert not failures, f"{len(failures)} of {RUNS} EtherCAT real-time runs failed:\n" + "\n".join(failures)
