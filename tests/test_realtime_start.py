@@ -243,21 +243,31 @@ def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_p
     master_if, drives_if = f"hm{tag}", f"hd{tag}"
     create_veth(master_if, drives_if)
     began = time.monotonic()
-    emulator = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "emulate", "--transport", "ethercat", "--ifname", drives_if]
-        + ["--clock", "realtime"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    config, failures, gaps, deadline_lost = soak_config(tmp_path), [], [], []
-    try:
+
+    def start_emulator():
+        emulator = subprocess.Popen(
+            [sys.executable, "-m", "hil.cli", "emulate", "--transport", "ethercat", "--ifname", drives_if]
+            + ["--clock", "realtime"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
         assert emulator.stdout is not None
         for line in emulator.stdout:  # its log lines share the pipe: up to the banner
             if line.startswith("hil emulate:"):
                 break
         said = Lines(emulator.stdout)
         time.sleep(0.5)
+        return emulator, said
+
+    def stop_emulator(emulator) -> None:
+        emulator.send_signal(signal.SIGINT)
+        emulator.wait(20)
+
+    config, failures, gaps, deadline_lost = soak_config(tmp_path), [], [], []
+    emulator, said = None, None
+    try:
+        emulator, said = start_emulator()
         for run in range(RUNS):
             watch = WireWatch(master_if)
             log_path = tmp_path / f"ecat{run}.cyclelog"
@@ -279,18 +289,24 @@ def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_p
             # the next 100 ms without outputs trip it by design: no master)
             op, last = watch.op_and_last_frame_s()
             wire_trips = said.between(op, last, "0x001B") if op is not None else []
-            if out.returncode == 5:
-                deadline_lost.append(run)
             problem = judge_ethercat_run(
                 out.returncode, out.stderr, read_cycle_log(log_path), wire_trips, gap
             )
             if problem:
                 failures.append(f"run {run}: {problem}")
+            if out.returncode == 5:
+                deadline_lost.append(run)
+                # the emulated arm keeps its pose between masters, and the reaction left it where
+                # it stopped (a loaded shoulder sinks in the quick stop): the next run's reference
+                # starts from home, beyond the following-error limit from there. A fresh emulator.
+                stop_emulator(emulator)
+                emulator, said = start_emulator()
     finally:
-        emulator.send_signal(signal.SIGINT)
-        emulator.wait(20)
+        if emulator is not None:
+            stop_emulator(emulator)
         remove_veth(master_if, drives_if)
     took_s = time.monotonic() - began
+    assert said is not None
     final = next((line for _, line in reversed(said.lines) if "drives: " in line), "")
     states = {part.rsplit(" ×", 1)[0] for part in final.split("drives: ", 1)[-1].split(", ")}
     seen = [round(1e3 * g, 2) for g in gaps if g is not None]
