@@ -254,6 +254,9 @@ def cmd_run(args) -> int:
                     "notes": result.notes,
                     "dc_phase": result.dc_phase,
                     "sync_errors": result.sync_errors,
+                    "fault_resets": result.fault_resets,
+                    "tracking_window": list(result.tracking_window),
+                    "tracking_covers": result.tracking_covers,
                 }
             )
         )
@@ -267,7 +270,10 @@ def cmd_run(args) -> int:
         f"{result.controller}, {payload}, model {result.model}: {result.cycles} cycles in "
         f"{result.wall_s:.1f} s"
     )
-    print("tracking error over the curve (q_d − q):")
+    if result.fault_resets:
+        print(f"fault resets: {result.fault_resets} (drive faulted mid-run, reset, enabled again, resumed)")
+    first, end = result.tracking_window
+    print(f"tracking error over {result.tracking_covers}, cycles {first}..{end - 1} (q_d − q):")
     print(_format_errors(result))
     if result.dc_phase is not None:
         from hil.cyclic import format_dc_phase
