@@ -153,6 +153,9 @@ class FaultOptions:
     ``max_fault_resets`` times per run (default none: every fault ends the run).
     ``max_following_error_deg``: the master's plausibility check; a joint this far from its
     reference ends the run as a following error (in CST the drive does not know the reference).
+    ``max_start_offset_deg``: how far a joint may be from ``[trajectory].home_q_rad`` when the
+    master first reads it, before any drive is enabled; farther, and the run does not start (the
+    reference begins at home: enabling there would command a jump).
     """
 
     inject: list[str] = field(default_factory=list)
@@ -160,12 +163,20 @@ class FaultOptions:
     resettable_codes: list[int] = field(default_factory=list)
     max_fault_resets: int = 0
     max_following_error_deg: float = 45.0
+    max_start_offset_deg: float = 5.0
 
     REACTIONS = ("quick_stop", "disable")
 
     @classmethod
     def from_table(cls, table: dict) -> FaultOptions:
-        known = {"inject", "reaction", "resettable_codes", "max_fault_resets", "max_following_error_deg"}
+        known = {
+            "inject",
+            "reaction",
+            "resettable_codes",
+            "max_fault_resets",
+            "max_following_error_deg",
+            "max_start_offset_deg",
+        }
         unknown = set(table) - known
         if unknown:
             raise ConfigError(f"[faults]: unknown keys {sorted(unknown)}; known: {sorted(known)}")
@@ -176,12 +187,15 @@ class FaultOptions:
         if reaction not in cls.REACTIONS:
             raise ConfigError(f"faults.reaction = {reaction!r}; expected one of {cls.REACTIONS}")
         codes = table.get("resettable_codes", [])
-        if not isinstance(codes, list) or not all(
-            isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 0xFFFF for c in codes
-        ):
+        if not isinstance(codes, list):
             raise ConfigError(
                 f"faults.resettable_codes = {codes!r} must be a list of 0x603F codes (0..0xFFFF)"
             )
+        for i, code in enumerate(codes):
+            if not (isinstance(code, int) and not isinstance(code, bool) and 0 <= code <= 0xFFFF):
+                raise ConfigError(
+                    f"faults.resettable_codes[{i}] = {code!r} is not a 0x603F code (an integer in 0..0xFFFF)"
+                )
         return cls(
             inject=list(inject),
             reaction=reaction,
@@ -189,6 +203,9 @@ class FaultOptions:
             max_fault_resets=_integer(table, "max_fault_resets", 0, 100, 0, where="faults"),
             max_following_error_deg=float(
                 _number(table, "max_following_error_deg", 0.001, 360.0, 45.0, where="faults")
+            ),
+            max_start_offset_deg=float(
+                _number(table, "max_start_offset_deg", 0.001, 360.0, 5.0, where="faults")
             ),
         )
 

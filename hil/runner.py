@@ -330,6 +330,21 @@ def tracking_errors(
     return (np.sqrt(np.mean(error**2, axis=0)), np.mean(np.abs(error), axis=0), np.max(np.abs(error), axis=0))
 
 
+def check_start_pose(q_rad: np.ndarray, home_q_rad: np.ndarray, limit_deg: float, joint_names) -> None:
+    """Refuse to enable drives whose joints are not where the reference begins: on real drives the
+    arm is wherever it was left, and an attached emulator where its last master left it."""
+    offset_deg = np.rad2deg(np.abs(np.asarray(q_rad, float) - home_q_rad))
+    worst = int(np.argmax(offset_deg))
+    if offset_deg[worst] > limit_deg:
+        measured = ", ".join(f"{q:.4f}" for q in q_rad)
+        raise ConfigError(
+            f"joint {joint_names[worst]} is {offset_deg[worst]:.2f}° from where the trajectory begins "
+            f"([trajectory].home_q_rad[{worst}] = {home_q_rad[worst]:.4f} rad; at most "
+            f"[faults].max_start_offset_deg = {limit_deg:g}°): no drive was enabled. Bring the arm "
+            f"home first, or begin where it is: home_q_rad = [{measured}]"
+        )
+
+
 class CyclicBringUp:
     """The bring-up and enable sequence of a session's drives, shared by :class:`DriveSession` and
     the benchmark's in-process session: each sets the attributes declared here."""
@@ -340,6 +355,7 @@ class CyclicBringUp:
     link: Any  # transport.link.Link
     started: bool
     first_loop_link_cycle: int | None
+    initial_q_rad: np.ndarray | None = None  # where the reference begins ([trajectory].home_q_rad)
 
     def start(self, hold_torque_nm=None) -> None:
         """Open the link, CST and scaling over SDO, the first exchange; then, with hold_torque_nm(q)
@@ -351,6 +367,13 @@ class CyclicBringUp:
                 f"the emulator has {self.link.n_drives} drives, the scenario's arm {self.n} joints"
             )
         self.scaling, self.rx, self.tx = start_cyclic(self.link, self.n)
+        if self.initial_q_rad is not None:
+            check_start_pose(
+                self.scaling.counts_to_position(self.tx["position"]),
+                self.initial_q_rad,
+                self.scenario.faults.max_start_offset_deg,
+                self.scenario.joint_names,
+            )
         if hold_torque_nm is not None:
             self.enable(hold_torque_nm)
         self._bring_up_timeout_s = self.link.answer_timeout_s
@@ -437,6 +460,7 @@ class DriveSession(CyclicBringUp):
         self.scenario = scenario
         self.clock = clock or scenario.cycle.clock
         self.n = len(scenario.joint_names)
+        self.initial_q_rad = np.asarray(initial_q, dtype=float)
         self.notes: list[str] = []
         self.started = False
         self.first_loop_link_cycle: int | None = None

@@ -43,3 +43,18 @@ def test_a_variant_of_a_variant_resolves_paths_where_the_root_scenario_is(tmp_pa
         scenario.resolve("arm6/identified.json") == (repo / "configs" / "arm6" / "identified.json").resolve()
     )
     assert scenario.raw["controllers"]["idc"]["kd"] == [40.0] * 6
+
+
+@pytest.mark.parametrize(
+    "faults, named",
+    [
+        ("resettable_codes = [0x4310, -1]", r"faults.resettable_codes\[1\] = -1"),
+        ("resettable_codes = [0x4310, 'x']", r"faults.resettable_codes\[1\] = 'x'"),
+        ("max_start_offset_deg = 0.0", "max_start_offset_deg"),
+    ],
+)
+def test_fault_policy_errors_name_the_key_and_the_value(tmp_path, faults, named):
+    path = tmp_path / "bad.toml"
+    path.write_text(f'base = "{DEFAULT_CONFIG}"\n[faults]\n{faults}\n')
+    with pytest.raises(ConfigError, match=named):
+        load_scenario(path)

@@ -167,6 +167,13 @@ def test_hil_run_attaches_to_a_running_emulator(tmp_path, ipc_dir):
         assert run.wait(120) == 0, run.stderr.read()
         assert not any(b"emulate" in open(f"/proc/{k}/cmdline", "rb").read() for k in children(run.pid))
         assert len(read_cycle_log(tmp_path / "a.cyclelog")) > 1000
+        # The first master left the arm where the curve ends, not at home: a second one must not
+        # enable drives whose reference would begin with a jump (before: it did, at once).
+        again = hil("run", short_config(tmp_path), "--endpoint", endpoint, "--log", tmp_path / "b.cyclelog")
+        assert again.wait(120) == 2
+        said = again.stderr.read().strip().splitlines()[-1]
+        assert "from where the trajectory begins" in said and "no drive was enabled" in said, said
+        assert "home_q_rad = [" in said and "max_start_offset_deg" in said, said
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(20)
