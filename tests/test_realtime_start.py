@@ -303,9 +303,10 @@ def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_p
                 failures.append(f"run {run}: {problem}")
             if out.returncode == 5:
                 deadline_lost.append(run)
-                # the emulated arm keeps its pose between masters, and the reaction left it where
-                # it stopped (a loaded shoulder sinks in the quick stop): the next run's reference
-                # starts from home, beyond the following-error limit from there. A fresh emulator.
+            if run + 1 < RUNS:
+                # the emulated arm keeps its pose between masters: where this run (or its reaction)
+                # left it, not home, where the next run's reference begins ([faults].
+                # max_start_offset_deg refuses that start). A fresh emulator, as over ZeroMQ.
                 stop_emulator(emulator)
                 emulator, said = start_emulator()
     finally:
