@@ -87,10 +87,11 @@ class CycleOptions:
     answer_timeout_cycles: float = 20.0
     max_skipped_fraction: float = 0.2
     skip_window_s: float = 0.5
+    transport: str = "zmq"  # not a [cycle] key: the scenario's [transport].kind (observer pairing)
 
     @classmethod
-    def from_table(cls, table: dict) -> CycleOptions:
-        known = set(cls.__dataclass_fields__) - {"timer_slack_ns"}
+    def from_table(cls, table: dict, transport: str = "zmq") -> CycleOptions:
+        known = set(cls.__dataclass_fields__) - {"timer_slack_ns", "transport"}
         unknown = set(table) - known
         if unknown:
             raise ConfigError(f"[cycle]: unknown keys {sorted(unknown)}; known: {sorted(known)}")
@@ -123,6 +124,7 @@ class CycleOptions:
             answer_timeout_cycles=float(_number(table, "answer_timeout_cycles", 0.1, 100.0, 20.0)),
             max_skipped_fraction=float(_number(table, "max_skipped_fraction", 0.0, 1.0, 0.2)),
             skip_window_s=float(_number(table, "skip_window_s", 0.01, 60.0, 0.5)),
+            transport=transport,
         )
 
     @property
@@ -137,10 +139,15 @@ class CycleOptions:
         so its results do not depend on the clock code)."""
         return (clock or self.clock) == "realtime" and self.pipelined
 
-    def observer_delay_cycles(self, clock: str | None = None) -> int:
+    def observer_delay_cycles(self, clock: str | None = None, transport: str | None = None) -> int:
         """Cycles between a torque and its measured effect as the loop runs: the bus's
-        command_delay_cycles, plus one when the cycle is pipelined (it reads the previous frame)."""
-        return self.command_delay_cycles + (1 if self.runs_pipelined(clock) else 0)
+        command_delay_cycles, plus one when the cycle is pipelined (it reads the previous frame) or,
+        in lockstep, when the transport is EtherCAT (an ESC answers a frame with the inputs of the
+        period before its outputs act; drive_emulator/ethercat/chain.py). `transport` defaults to
+        the scenario's [transport].kind."""
+        clock = clock or self.clock
+        answers_first = clock == "lockstep" and (transport or self.transport) == "ethercat"
+        return self.command_delay_cycles + (1 if self.runs_pipelined(clock) or answers_first else 0)
 
 
 @dataclass(frozen=True)
@@ -261,7 +268,7 @@ def load_scenario(path: str | Path | None = None, _variants: tuple[Path, ...] = 
     if not isinstance(joints, list) or not all(isinstance(j, str) for j in joints):
         raise ConfigError(f"{path}: robot.joints = {joints!r} must be a list of joint names")
     try:
-        cycle = CycleOptions.from_table(raw.get("cycle", {}))
+        cycle = CycleOptions.from_table(raw.get("cycle", {}), _transport_kind(raw))
         faults = FaultOptions.from_table(raw.get("faults", {}))
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from None
@@ -276,6 +283,11 @@ def load_scenario(path: str | Path | None = None, _variants: tuple[Path, ...] = 
     )
     scenario.relative_to = path_for_relative.resolve().parent
     return scenario
+
+
+def _transport_kind(raw: dict) -> str:
+    table = raw.get("transport", {})
+    return str(table.get("kind", "zmq")) if isinstance(table, dict) else "zmq"
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -316,7 +328,7 @@ def apply_overrides(scenario: Scenario, assignments: list[str]) -> None:
             else:
                 table = table[part]
     try:  # the tables read once at load
-        scenario.cycle = CycleOptions.from_table(scenario.raw.get("cycle", {}))
+        scenario.cycle = CycleOptions.from_table(scenario.raw.get("cycle", {}), _transport_kind(scenario.raw))
         scenario.faults = FaultOptions.from_table(scenario.raw.get("faults", {}))
     except ConfigError as error:
         raise ConfigError(f"--set: {error}") from None

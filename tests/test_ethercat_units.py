@@ -5,6 +5,7 @@ Frames are built here the way SOEM builds them and fed to EscChain.handle_frame 
 from __future__ import annotations
 
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -59,6 +60,7 @@ class MiniMaster:
             specs.append((cmd, self.idx, adp, ado, data))
         request = fr.build_frame(specs)
         reply = self.chain.handle_frame(request)
+        self.chain.finish_frame()  # as the server does once the reply is sent
         assert reply is not None and len(reply) == len(request)
         out = fr.parse_reply(reply)
         assert [d.idx for d in out] == [s[1] for s in specs]
@@ -265,15 +267,22 @@ def test_process_data_working_counter_by_state_and_lockstep_steps_once_per_lrw(c
     cycle = emulator.cycle
     data, wkc = m.lrw(0, rx.tobytes() + bytes(15 * N))
     assert wkc == 3 * N and emulator.cycle == cycle + 1
+    # Answer first, step after: this reply holds the inputs from before these outputs acted
+    # (shutdown not yet applied), the next one those of the period they acted in.
     tx = np.frombuffer(data[7 * N :], dtype=pdo.TXPDO)
-    assert all(
+    assert not any(
         cia402.state_from_statusword(int(s)) == cia402.State.READY_TO_SWITCH_ON for s in tx["statusword"]
     )
     # The same frame again (a retry with the same index): same reply, no second plant step.
     request = fr.build_frame([(Cmd.LRW, 0x42, 0, 0, rx.tobytes() + bytes(15 * N))])
     first = chain.handle_frame(request)
+    assert emulator.cycle == cycle + 1  # the step this frame owes comes after its reply
     assert chain.handle_frame(request) == first
     assert emulator.cycle == cycle + 2 and chain.stats["duplicates"] == 1
+    tx = np.frombuffer(fr.parse_reply(first)[0].data[7 * N :], dtype=pdo.TXPDO)
+    assert all(
+        cia402.state_from_statusword(int(s)) == cia402.State.READY_TO_SWITCH_ON for s in tx["statusword"]
+    )
     # LRD / LWR count once per direction per ESC
     adp, ado = fr.logical_address(7 * N)
     assert m.one(Cmd.LRD, adp, ado, bytes(15 * N))[1] == N
@@ -600,3 +609,68 @@ def test_mapping_objects_refuse_what_a_real_drive_refuses(emulator):
     with pytest.raises(SdoAbort) as info:
         fixed.od.write(0x1600, 0, 0)
     assert info.value.code == 0x06010002
+
+
+def _frame_sequence(m: MiniMaster) -> list[bytes]:
+    """A master's life on the chain, every reply recorded: bring-up, enabling over LRW, LRD/LWR at
+    offsets that cut FMMUs in two, an FMMU moved in OP, a drive to SAFE-OP and back."""
+    replies: list[bytes] = []
+    handle = m.chain.handle_frame
+
+    def recording(frame):
+        reply = handle(frame)
+        replies.append(reply)
+        return reply
+
+    m.chain.handle_frame = recording
+    m.bring_to_op()
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    for k, controlword in enumerate([0x06] * 3 + [0x07] * 3 + [0x0F] * 20):
+        rx["controlword"] = controlword
+        rx["target_torque"] = (np.arange(N) + 1) * k
+        m.lrw(0, rx.tobytes() + bytes(15 * N))
+    adp, ado = fr.logical_address(3)
+    m.one(Cmd.LRD, adp, ado, bytes(7 * N + 20))  # from inside drive 0's outputs into the inputs
+    m.one(Cmd.LWR, adp, ado, rx.tobytes()[3:])
+    m.one(Cmd.LRW, adp, ado, bytes(100))
+    moved = struct.pack("<IHBBHBBBxxx", 0x4000, 7, 0, 7, 0x1100, 0, 2, 1)
+    m.fpwr(0x1002, 0x0600, moved)  # drive 1's outputs now at logical 0x4000
+    m.lrw(0, rx.tobytes() + bytes(15 * N))
+    m.lrw(0x4000, rx.tobytes()[7:14])
+    m.request_state(0x1003, SAFEOP)
+    m.lrw(0, rx.tobytes() + bytes(15 * N))
+    m.request_state(0x1003, OP)
+    for _ in range(5):
+        m.lrw(0, rx.tobytes() + bytes(15 * N))
+    return replies
+
+
+def test_planned_logical_datagrams_answer_bit_identically_to_walking_the_fmmus():
+    runs = []
+    for planned in (True, False):
+        em = make_emulator()
+        try:
+            chain = EscChain(em, watchdog_timeout_s=1.0, now=FakeTime())
+            chain.planned = planned
+            runs.append(_frame_sequence(MiniMaster(chain)))
+            if planned:
+                assert chain._plans  # the plans were used (and rebuilt after each change)
+        finally:
+            em.close()
+    assert len(runs[0]) == len(runs[1]) > 100
+    assert [i for i, (a, b) in enumerate(zip(*runs)) if a != b] == []
+
+
+def test_ethercat_lockstep_pairs_the_observer_one_cycle_later():
+    """The ESC answers with the inputs of the period before the frame's outputs act (chain.py): one
+    cycle more than ZeroMQ lockstep, as many as a pipelined real-time cycle."""
+    from hil.config import load_scenario
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    over_ethercat = load_scenario(configs / "ethercat_mixed.toml").cycle
+    assert over_ethercat.observer_delay_cycles("lockstep") == 3
+    assert over_ethercat.observer_delay_cycles("realtime") == 3
+    default = load_scenario().cycle
+    assert default.observer_delay_cycles("lockstep") == 2
+    assert default.observer_delay_cycles("lockstep", transport="ethercat") == 3

@@ -515,7 +515,9 @@ def test_ethercat_drive_fault_posts_a_coe_emergency_and_op_loss_shortens_the_wkc
     rx["mode"] = cia402.MODE_CST
     rx["controlword"] = 0x06
     results = [_lrw(master, rx) for _ in range(20)]
-    assert results[4][0]["error_code"][1] == 0 and results[5][0]["error_code"][1] == 0x7305
+    # injected at cycle 5; the ESC answers cycle 5 from its buffers before the plant period in
+    # which the fault happens, so cycle 6's inputs carry it (EtherCAT chain.py: answer first)
+    assert results[5][0]["error_code"][1] == 0 and results[6][0]["error_code"][1] == 0x7305
     # the emergency waits in joint 2's SM1: CoE service 1, error code 0x7305, error register 0x01
     data, wkc = master.fprd(0x1002, 0x1080, 128)
     assert wkc == 1

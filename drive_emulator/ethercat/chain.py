@@ -8,12 +8,20 @@ ESC as in SOEM PR #375):
   per ESC (not per FMMU); ARMW/FRMW: the addressed ESC reads (+1), the others write (+1);
 - broadcast reads OR their data into the frame; NOP is passed on untouched.
 
-Process data and the plant:
-- lockstep: an LRW/LWR that completes the outputs of at least one drive in OP advances the plant one
-  period (emulator.exchange) between the write and the read phase of the datagram, so its reply
-  carries the inputs sampled after that period;
+Process data and the plant (answer first, step after, as an ESC does: its SyncManager buffers hold
+the inputs of the last sync event and the drive works between frames, so the reply is on the wire
+within microseconds):
+- lockstep: an LRW/LWR that completes the outputs of at least one drive in OP is answered with the
+  inputs the last plant period left in SM3; then (finish_frame, which the server calls after
+  sending the reply) the plant advances one period (emulator.exchange) with the outputs just
+  received, and its inputs go into SM3 for the next frame. So a frame's inputs answer the previous
+  frame's outputs: one cycle more between a torque and its measured effect than over ZeroMQ, where
+  the reply waits for the step (the master's observer pairs accordingly,
+  hil.config.CycleOptions.observer_delay_cycles);
 - realtime: fresh outputs are latched (emulator.set_outputs) after the frame; the server steps the
   plant on its own clock (step_plant) and the inputs are refreshed after each step.
+Which bytes of a logical datagram belong to which ESC's FMMUs is planned once per (address, length)
+and mapping (_plan); an ESC drops the plans when an FMMU or SM register or its AL status changes.
 A drive not in OP gets zero outputs (controlword 0: disable voltage). When the SM watchdog trips,
 emulator.communication_lost() is called once per loss of communication.
 
@@ -54,6 +62,7 @@ from transport import pdo
 log = logging.getLogger("hil.ethercat")
 CLOCKS = ("lockstep", "realtime")
 DUPLICATE_WINDOW_S = 0.5
+MAX_PLANS = 64  # logical (address, length) pairs whose plans are kept; SOEM uses one or two
 WATCHDOG_CHECK_S = 0.001
 
 
@@ -109,9 +118,14 @@ class EscChain:
             coe = CoeServer(od, desc.mbx_in[1], drive=drive - 1 if kind == "drive" else None)
             esc = Esc(position, len(kinds), desc, sii, coe, now=now)
             esc.on_state = self._state_changed
+            esc.on_mapping = self._drop_plans
             self.escs.append(esc)
             (self.drive_escs if kind == "drive" else self.io_escs if kind == "io" else []).append(esc)
         self.stats: Counter = Counter()
+        self.planned = True  # False: walk the FMMUs for every datagram (the reference path)
+        self._plans: dict[tuple[int, int], tuple[list, list]] = {}
+        self._plan_generation = 0
+        self._step_due = False  # lockstep: a plant step owed for the outputs of the last frame
         self._last_request: bytes | None = None
         self._last_reply: bytes | None = None
         self._last_time = 0.0
@@ -210,7 +224,18 @@ class EscChain:
                 self.emulator.set_outputs(self._rx_records())
 
     # -- frames -----------------------------------------------------------------------------------
+    def finish_frame(self) -> None:
+        """Lockstep: the plant period owed for the outputs the last frame completed, with them; the
+        inputs it samples go into SM3 for the next frame (a real ESC answers from its buffers at
+        once and the drive works between frames). The server calls this after sending the reply;
+        handle_frame calls it first if nobody did, so the order is the same either way."""
+        if self._step_due:
+            self._step_due = False
+            self._set_inputs(self.emulator.exchange(self._rx_records()))
+            self.stats["plant_steps"] += 1
+
     def handle_frame(self, frame) -> bytes | None:
+        self.finish_frame()
         self.stats["frames"] += 1
         if fr.ethertype(frame) != fr.ETHERTYPE_ECAT:
             self.stats["foreign"] += 1
@@ -347,45 +372,63 @@ class EscChain:
 
     def _logical(self, cmd: int, address: int, buf: bytearray, off: int, n: int, wkc: int):
         fresh = False
-        escs = self.escs
+        plan = self._plan(address, n) if self.planned else None
+        generation = self._plan_generation
         if cmd != Cmd.LRD:
             inc = 2 if cmd == Cmd.LRW else 1
-            for esc in escs:
+            for esc, pieces in plan[0] if plan is not None else self._pieces(address, n, 0x02):
                 esc.outputs_fresh = False
-                if self._logical_write(esc, address, buf, off, n):
+                hit = False
+                for phys, s, e in pieces:
+                    if esc.write(phys, bytes(buf[off + s : off + e])):
+                        hit = True
+                if hit:
                     wkc += inc
                 fresh |= esc.outputs_fresh
             if fresh and self.clock == "lockstep":
-                self._set_inputs(self.emulator.exchange(self._rx_records()))
-                self.stats["plant_steps"] += 1
+                self._step_due = True  # after the reply is on the wire (finish_frame)
         if cmd != Cmd.LWR:
-            for esc in escs:
-                if self._logical_read(esc, address, buf, off, n):
+            if plan is not None and generation != self._plan_generation:
+                plan = None  # the write phase changed a mapping (an FMMU onto registers): walk anew
+            for esc, pieces in plan[1] if plan is not None else self._pieces(address, n, 0x01):
+                hit = False
+                for phys, s, e in pieces:
+                    data = esc.read(phys, e - s)
+                    if data is not None:
+                        buf[off + s : off + e] = data
+                        hit = True
+                if hit:
                     wkc += 1
         return wkc, fresh
 
-    @staticmethod
-    def _logical_write(esc: Esc, address: int, buf: bytearray, off: int, n: int) -> bool:
-        hit = False
+    def _pieces(self, address: int, n: int, direction: int) -> list:
+        """What a logical access of `n` bytes at `address` touches, for FMMUs of `direction` (0x01
+        read, 0x02 write): per ESC in line order (every ESC, so outputs_fresh is reset on each),
+        the (physical address, start, end in the datagram's data) of each overlapping FMMU."""
         end = address + n
-        for log_start, log_end, phys, kind in esc._fmmus():
-            if not kind & 0x02 or log_start >= end or address >= log_end:
-                continue
-            s, e = max(address, log_start), min(end, log_end)
-            if esc.write(phys + s - log_start, bytes(buf[off + s - address : off + e - address])):
-                hit = True
-        return hit
+        found = []
+        for esc in self.escs:
+            pieces = []
+            for log_start, log_end, phys, kind in esc._fmmus():
+                if not kind & direction or log_start >= end or address >= log_end:
+                    continue
+                s, e = max(address, log_start), min(end, log_end)
+                pieces.append((phys + s - log_start, s - address, e - address))
+            if pieces or direction == 0x02:
+                found.append((esc, tuple(pieces)))
+        return found
 
-    @staticmethod
-    def _logical_read(esc: Esc, address: int, buf: bytearray, off: int, n: int) -> bool:
-        hit = False
-        end = address + n
-        for log_start, log_end, phys, kind in esc._fmmus():
-            if not kind & 0x01 or log_start >= end or address >= log_end:
-                continue
-            s, e = max(address, log_start), min(end, log_end)
-            data = esc.read(phys + s - log_start, e - s)
-            if data is not None:
-                buf[off + s - address : off + e - address] = data
-                hit = True
-        return hit
+    def _plan(self, address: int, n: int) -> tuple[list, list]:
+        """The (write, read) pieces of a logical datagram, computed once per mapping: an ESC drops
+        them all (on_mapping) when an FMMU or SM register or its AL status changes."""
+        key = (address, n)
+        plan = self._plans.get(key)
+        if plan is None:
+            if len(self._plans) >= MAX_PLANS:  # a master (or the fuzzer) sweeping addresses
+                self._plans.clear()
+            plan = self._plans[key] = (self._pieces(address, n, 0x02), self._pieces(address, n, 0x01))
+        return plan
+
+    def _drop_plans(self) -> None:
+        self._plans.clear()
+        self._plan_generation += 1

@@ -163,6 +163,9 @@ class Esc:
         self.now = now
         self.mem = bytearray(MEM_SIZE)
         self.on_state: Callable[[Esc, int, int, bool], None] = lambda esc, old, new, watchdog: None
+        # Called when what a logical datagram does here may change (an FMMU or SM register written,
+        # the AL status changed): the chain drops its per-frame plans.
+        self.on_mapping: Callable[[], None] = lambda: None
         self.outputs_fresh = False
         self.watchdog_trips = 0
         self._sms_cache: list | None = None
@@ -311,6 +314,8 @@ class Esc:
         return struct.unpack_from("<H", self.mem, REG_AL_CODE)[0]
 
     def _set_status(self, status: int, code: int) -> None:
+        if self.mem[REG_AL_STATUS] != status:
+            self.on_mapping()
         self.mem[REG_AL_STATUS] = status
         struct.pack_into("<H", self.mem, REG_AL_CODE, code)
 
@@ -594,8 +599,10 @@ class Esc:
             mem[addr:end] = data
         if _overlaps(addr, end, REG_FMMU, REG_FMMU + 16 * N_FMMU):
             self._fmmu_cache = None
+            self.on_mapping()
         if _overlaps(addr, end, REG_SM, REG_SM + 8 * N_SM):
             self._sms_cache = self._pd_sms = None
+            self.on_mapping()
             if _overlaps(addr, end, REG_SM + 8 + 6, REG_SM + 8 + 7):
                 self._repeat_request()
         if _overlaps(addr, end, REG_EEP_CONTROL, REG_EEP_CONTROL + 2):

@@ -6,8 +6,9 @@ Use it on an interface you created for it (a veth end, see veth.py), never on a 
 drives. Needs CAP_NET_RAW (root). The master (pysoem/SOEM, unmodified) runs on the other veth end.
 
 Clocks:
-- lockstep: each LRW carrying outputs advances the plant one period (deterministic, as fast as the
-  master cycles); the loop wakes at least every 2 ms for the SM watchdog and stop requests;
+- lockstep: each LRW carrying outputs is answered at once, then advances the plant one period
+  (deterministic, as fast as the master cycles; chain.py); the loop wakes at least every 2 ms for
+  the SM watchdog and stop requests;
 - realtime: the plant steps on its own deadline grid (period_s, absolute deadlines; missed ticks are
   skipped and counted in stats["skipped_ticks"], never caught up in a burst) with the latched
   outputs; frames are answered between steps. At a tick the frames already queued are read before
@@ -113,6 +114,7 @@ class EthercatServer:
                 except OSError as error:  # e.g. the peer end went down
                     self.chain.stats["send_errors"] += 1
                     log.debug("send failed: %s", error)
+            self.chain.finish_frame()  # the plant's work once the reply is on the wire
         return served
 
     def _send_delayed(self) -> float:
