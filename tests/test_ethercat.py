@@ -137,6 +137,7 @@ def test_link_maps_pdos_reaches_op_and_enables_the_drives_over_pdo(bus):
         rx = pdo.rx_image(N)
         rx["mode"] = cia402.MODE_CST
         rx["controlword"] = 0x06
+        link.exchange(rx)  # answered from the ESCs' buffers before the shutdown acts (chain.py)
         tx = link.exchange(rx)
         assert all(
             cia402.state_from_statusword(int(s)) == cia402.State.READY_TO_SWITCH_ON for s in tx["statusword"]

@@ -452,7 +452,10 @@ def test_mixed_chain_coupler_drives_io_and_the_estop_stops_every_drive_within_on
                 if link.estop_active:
                     break
             seen = len(states)  # the exchange whose inputs showed the open e-stop line
-            tx = _exchange(link, rx)  # the next frame carries quick stop to every drive
+            _exchange(link, rx)  # the next frame carries quick stop to every drive
+            # ... and, answered from the ESCs' buffers before the drives act on it (chain.py), the
+            # one after shows them out of Operation enabled
+            tx = _exchange(link, rx)
             after = [cia402.state_from_statusword(int(s)) for s in tx["statusword"]]
             assert link.estop_active and seen <= 3
             assert all(s != cia402.State.OPERATION_ENABLED for s in after), after

@@ -674,3 +674,98 @@ def test_ethercat_lockstep_pairs_the_observer_one_cycle_later():
     default = load_scenario().cycle
     assert default.observer_delay_cycles("lockstep") == 2
     assert default.observer_delay_cycles("lockstep", transport="ethercat") == 3
+
+
+def _upload_u(m: MiniMaster, station: int, index: int, sub: int, counter: int) -> int:
+    reply = m.mailbox(station, _upload(index, sub), counter)
+    assert reply[8] >> 5 == 2, f"SDO upload 0x{index:04X}:{sub:02X} aborted: {reply.hex()}"
+    return struct.unpack_from("<I", reply, 12)[0]
+
+
+def _dc_op_master(chain, cycle_ns):
+    """Bring-up with SYNC0 programmed as pysoem's dc_sync does (0x0990 start, 0x09A0 cycle, 0x0981 = 3)."""
+    m = MiniMaster(chain)
+    m.enumerate()
+    reference = struct.unpack("<Q", m.fprd(0x1001, 0x0910, 8)[0])[0]
+    for i in range(N):
+        station = 0x1001 + i
+        m.configure_mailbox(station)
+        assert m.request_state(station, PREOP | 0x10)[0] == PREOP
+        m.configure_process_data(station, i)
+        local = struct.unpack("<Q", m.fprd(station, 0x0910, 8)[0])[0]
+        m.fpwr(station, 0x0920, struct.pack("<Q", (reference - local) % (1 << 64)))  # one system time
+        now = struct.unpack("<Q", m.fprd(station, 0x0910, 8)[0])[0]
+        m.fpwr(station, 0x09A0, struct.pack("<I", cycle_ns))
+        m.fpwr(station, 0x0990, struct.pack("<Q", (now // cycle_ns + 2) * cycle_ns))
+        m.fpwr(station, 0x0981, b"\x03")
+        assert m.request_state(station, SAFEOP)[0] == SAFEOP
+        assert m.request_state(station, OP)[0] == OP
+    return m
+
+
+def test_realtime_dc_drives_take_outputs_and_latch_inputs_at_sync0_and_supervise_them(emulator):
+    """A drive with SYNC0 active acts at its SYNC0 events, not when a frame passes; a frame less than
+    the calc-and-copy time before SYNC0 counts in 0x1C32:0C; outputs missing two SYNC0 events in a
+    row (+3 each, limit 4) put it in SAFE-OP + ERROR with 0x001A, 0x1C32:0B and :20 say so."""
+    clock = FakeTime()
+    cycle_ns = 1_000_000
+    chain = EscChain(emulator, clock="realtime", watchdog_timeout_s=1.0, now=clock)
+    m = _dc_op_master(chain, cycle_ns)
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    rx["controlword"] = 0x06
+    rx["target_torque"] = np.arange(N) + 1
+
+    def to_sync0(before_s=0.0):  # the drives' clocks agree within a microsecond: the last of them
+        clock.t = max(e.next_sync0_s() for e in chain.drive_escs) - before_s
+
+    to_sync0(0.0005)
+    m.lrw(0, rx.tobytes() + bytes(15 * N))
+    assert list(emulator.rx["target_torque"]) == [0] * N  # held until SYNC0
+    to_sync0()
+    chain.sync0_events()
+    assert list(emulator.rx["target_torque"]) == list(range(1, N + 1))
+    for _ in range(5):  # well fed: a frame mid-cycle, then SYNC0
+        to_sync0(0.0005)
+        m.lrw(0, rx.tobytes() + bytes(15 * N))
+        to_sync0()
+        chain.sync0_events()
+    assert chain.sync_counters()["sm_event_missed"] == [0] * N
+    to_sync0(5e-6)  # 5 µs before SYNC0: less than the 20 µs calc-and-copy time
+    m.lrw(0, rx.tobytes() + bytes(15 * N))
+    to_sync0()
+    chain.sync0_events()
+    assert chain.sync_counters()["cycle_time_too_small"] == [1] * N
+    assert m.fprd(0x1001, 0x0130, 1)[0] == bytes([OP])
+    to_sync0()
+    chain.sync0_events()  # one miss: 3 < 4, still OP
+    assert m.fprd(0x1001, 0x0130, 1)[0] == bytes([OP])
+    clock.t += 1e-4
+    to_sync0()
+    chain.sync0_events()  # a second one in a row: 6 >= 4
+    for i in range(N):
+        status, _, code = struct.unpack("<HHH", m.fprd(0x1001 + i, 0x0130, 6)[0])
+        assert (status, code) == (SAFEOP | 0x10, 0x001A)
+    assert _upload_u(m, 0x1001, 0x1C32, 0x0B, 1) & 0xFFFF == 2
+    assert _upload_u(m, 0x1001, 0x1C32, 0x0C, 2) & 0xFFFF == 1
+    assert _upload_u(m, 0x1001, 0x1C32, 0x20, 3) & 0xFF == 1
+    assert _upload_u(m, 0x1001, 0x10F1, 0x02, 4) & 0xFFFF == 4
+    assert list(emulator.rx["controlword"]) == [0] * N  # SAFE-OP: safe outputs
+
+
+def test_a_free_run_drive_in_real_time_still_acts_on_frame_arrival(emulator):
+    chain = EscChain(emulator, clock="realtime")
+    m = MiniMaster(chain)
+    m.bring_to_op()
+    assert chain.next_sync0_s() == float("inf")
+
+
+def test_realtime_dc_drive_whose_sync0_is_switched_off_in_op_reports_a_fatal_sync_error(emulator):
+    """No SYNC0 events any more while the drive runs on them: SAFE-OP + ERROR, 0x002C (the SSC's
+    bDcRunning = FALSE in CheckIfEcatError; ETG.1000.6 Table 11 "Fatal Sync error")."""
+    chain = EscChain(emulator, clock="realtime", watchdog_timeout_s=1.0, now=FakeTime())
+    m = _dc_op_master(chain, 1_000_000)
+    m.fpwr(0x1002, 0x0981, b"\x00")
+    status, _, code = struct.unpack("<HHH", m.fprd(0x1002, 0x0130, 6)[0])
+    assert (status, code) == (SAFEOP | 0x10, 0x002C)
+    assert m.fprd(0x1001, 0x0130, 1)[0] == bytes([OP])  # the others still run on theirs

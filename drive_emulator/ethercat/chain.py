@@ -19,7 +19,10 @@ within microseconds):
   the reply waits for the step (the master's observer pairs accordingly,
   hil.config.CycleOptions.observer_delay_cycles);
 - realtime: fresh outputs are latched (emulator.set_outputs) after the frame; the server steps the
-  plant on its own clock (step_plant) and the inputs are refreshed after each step.
+  plant on its own clock (step_plant) and the inputs are refreshed after each step. A drive with
+  SYNC0 active (0x0981 = 3) instead takes its outputs and latches its inputs at its SYNC0 events
+  (0x0990 + k × 0x09A0 on its own system time; the server calls sync0_events when one is due) and
+  supervises them (esc.py: 0x1C32:0B/:0C/:20, SAFE-OP + 0x001A when outputs keep missing SYNC0).
 Which bytes of a logical datagram belong to which ESC's FMMUs is planned once per (address, length)
 and mapping (_plan); an ESC drops the plans when an FMMU or SM register or its AL status changes.
 A drive not in OP gets zero outputs (controlword 0: disable voltage). When the SM watchdog trips,
@@ -119,6 +122,7 @@ class EscChain:
             esc = Esc(position, len(kinds), desc, sii, coe, now=now)
             esc.on_state = self._state_changed
             esc.on_mapping = self._drop_plans
+            esc.sync_latching = clock == "realtime"  # SYNC0-timed only on the real clock
             self.escs.append(esc)
             (self.drive_escs if kind == "drive" else self.io_escs if kind == "io" else []).append(esc)
         self.stats: Counter = Counter()
@@ -142,7 +146,9 @@ class EscChain:
 
     # -- plant ------------------------------------------------------------------------------------
     def _rx_records(self) -> np.ndarray:
-        return np.frombuffer(b"".join(esc.outputs() for esc in self.drive_escs), dtype=pdo.RXPDO).copy()
+        return np.frombuffer(
+            b"".join(esc.applied_outputs() for esc in self.drive_escs), dtype=pdo.RXPDO
+        ).copy()
 
     def _set_inputs(self, tx: np.ndarray) -> None:
         codes = tx["error_code"]
@@ -159,6 +165,35 @@ class EscChain:
         """The I/O terminal's inputs: bit 0 is the normally closed e-stop line (1 = healthy)."""
         pressed = self.estop_line is not None and self.estop_line.is_set()
         return 0x00 if pressed else 0x01
+
+    def next_sync0_s(self) -> float:
+        """Real time: when the next SYNC0 event of a drive with SYNC0 active is due (monotonic s;
+        inf if none)."""
+        due = [t for esc in self.drive_escs if (t := esc.next_sync0_s()) is not None]
+        return min(due) if due else float("inf")
+
+    def sync0_events(self, now: float | None = None) -> None:
+        """Real time: the SYNC0 events that are due: each such drive takes its outputs and latches
+        its inputs (Esc.sync0_event); the emulator then acts on the outputs taken."""
+        now = self.now() if now is None else now
+        taken = 0
+        for esc in self.drive_escs:
+            due = esc.next_sync0_s()
+            if due is not None and due <= now:
+                esc.sync0_event()
+                taken += 1
+        if taken:
+            self.stats["sync0_events"] += taken
+            self.emulator.set_outputs(self._rx_records())
+
+    def sync_counters(self) -> dict:
+        """Per drive: 0x1C32:0B, :0C, :20 and the events the server slept through."""
+        return {
+            "sm_event_missed": [e.sm_event_missed for e in self.drive_escs],
+            "cycle_time_too_small": [e.cycle_time_too_small for e in self.drive_escs],
+            "sync_error": [int(e.sync_error) for e in self.drive_escs],
+            "sync0_skipped": [e.sync0_skipped for e in self.drive_escs],
+        }
 
     def refresh_inputs(self) -> None:
         self._set_inputs(self.emulator.inputs())
@@ -234,7 +269,9 @@ class EscChain:
             self._set_inputs(self.emulator.exchange(self._rx_records()))
             self.stats["plant_steps"] += 1
 
-    def handle_frame(self, frame) -> bytes | None:
+    def handle_frame(self, frame, arrival_s: float | None = None) -> bytes | None:
+        """`arrival_s`: when the frame reached the interface (the server's kernel timestamp, on
+        the chain's clock); default now."""
         self.finish_frame()
         self.stats["frames"] += 1
         if fr.ethertype(frame) != fr.ETHERTYPE_ECAT:
@@ -251,7 +288,7 @@ class EscChain:
         if self.faults is not None and self._injected_loss(datagrams):
             self.stats["injected_drops"] += 1
             return None
-        now = self.now()
+        now = self.now() if arrival_s is None else arrival_s
         if request == self._last_request and now - self._last_time < DUPLICATE_WINDOW_S:
             self.stats["duplicates"] += 1
             return self._last_reply

@@ -112,6 +112,15 @@ AL_SM_WATCHDOG = 0x001B
 AL_INVALID_OUTPUT_CONFIG = 0x001D
 AL_INVALID_INPUT_CONFIG = 0x001E
 AL_INVALID_DC_SYNC = 0x0030
+AL_SYNC_ERROR = 0x001A  # "Synchronization error": outputs kept missing the SYNC0 window
+AL_FATAL_SYNC_ERROR = 0x002C  # "Fatal Sync error": no SYNC0 events any more (SYNC0 switched off in OP)
+
+# SYNC0 supervision as the EtherCAT Slave Stack Code does it (ecatappl.c Sync0_Isr, PDI_Isr,
+# CheckIfEcatError): +3 at a SYNC0 event without fresh outputs since the previous one, -1 per good
+# cycle, the sync error at 0x10F1:02 (default MAX_SM_EVENT_MISSED = 4, ecatslv.h).
+SYNC_ERROR_STEP_MISS = 3
+SYNC_ERROR_LIMIT_DEFAULT = 4
+CALC_AND_COPY_NS = 20_000  # 0x1C32:06
 
 SM_FULL = 0x08
 
@@ -184,7 +193,21 @@ class Esc:
         self.frame_time_s: float | None = None
         self.configured_cycle_ns = 0  # 0x1C32:02 as the master wrote it (0: not written)
         self.sync_type_written = 0
-        self.sm_event_missed = 0
+        self.sm_event_missed = 0  # 0x1C32:0B: SYNC0 events without fresh outputs since the previous
+        self.cycle_time_too_small = 0  # 0x1C32:0C: outputs completed less than CALC_AND_COPY_NS before SYNC0
+        self.sync_error_counter = 0  # +3 per miss, -1 per good cycle (the SSC's counter)
+        self.sync_error_limit = SYNC_ERROR_LIMIT_DEFAULT  # 0x10F1:02
+        self.sync_error = False  # 0x1C32:20 while the counter is at the limit
+        # Real time with SYNC0 active (the chain sets sync_latching): the drive takes its outputs
+        # and latches its inputs at SYNC0 events, not when a frame passes.
+        self.sync_latching = False
+        self._next_sync0_ns: int | None = None  # system time of the next SYNC0 event to act on
+        self._next_sync0_s: float | None = None  # the same on the monotonic clock (cached)
+        self._supervising = False
+        self.sync0_skipped = 0
+        self._outputs_since_sync0 = False
+        self._latched_record: bytes | None = None  # the outputs taken at the last SYNC0 event
+        self._input_record: bytes | None = None  # the drive's latest inputs, for the next latch
         self._install_objects()
         coe.mappable = (desc.rx_mappable, desc.tx_mappable)
         self.pdo = PdoConfig(desc, coe.od, lambda: self.state)
@@ -253,9 +276,15 @@ class Esc:
             od.add_constant(index, 8, "Get cycle time", "u16", 0)
             od.add_constant(index, 9, "Delay time", "u32", 0)
             od.add(index, 10, "Sync0 cycle time", "u32", lambda: self.sync0_cycle_ns)
-            od.add(index, 11, "SM event missed", "u16", lambda: self.sm_event_missed)
-            od.add_constant(index, 12, "Cycle time too small", "u16", 0)
-            od.add_constant(index, 0x20, "Sync error", "u8", 0)
+            od.add(index, 11, "SM event missed", "u16", lambda: min(self.sm_event_missed, 0xFFFF))
+            od.add(index, 12, "Cycle time too small", "u16", lambda: min(self.cycle_time_too_small, 0xFFFF))
+            od.add(index, 0x20, "Sync error", "u8", lambda: int(self.sync_error))
+        if dc is not None:
+            od.add_constant(0x10F1, 0, "Error settings", "u8", 2)
+            od.add_constant(0x10F1, 1, "Local error reaction", "u32", 0)
+            od.add(
+                0x10F1, 2, "Sync error counter limit", "u16", lambda: self.sync_error_limit, self._write_limit
+            )
         # What the device says it is: the profile's identity (SII and 0x1018 agree), serial kept.
         desc = self.desc
         od.add_constant(0x1008, 0, "Device name", "str", desc.name)
@@ -277,6 +306,9 @@ class Esc:
                 store[index] = 0
                 setter = (lambda v, i=index: store.__setitem__(i, v)) if writable else None
                 od.add(index, 0, name, kind, lambda i=index: store[i], setter)
+
+    def _write_limit(self, value: int) -> None:
+        self.sync_error_limit = value  # 0: no sync error reaction (as in the SSC)
 
     def _sync_type(self) -> int:
         return 2 if self.sync0_active else self.sync_type_written
@@ -334,6 +366,8 @@ class Esc:
         if code:
             self._set_status(current | AL_ERROR, code)
             return
+        if current == PREOP and requested == SAFEOP:  # process data start anew: so do their counts
+            self.sm_event_missed = self.cycle_time_too_small = self.sync0_skipped = 0
         self._enter(current, requested)
 
     def _transition_error(self, current: int, requested: int) -> int:
@@ -393,6 +427,7 @@ class Esc:
 
     def _enter(self, old: int, new: int, watchdog: bool = False) -> None:
         self._set_status(new | (AL_ERROR if watchdog else 0), AL_SM_WATCHDOG if watchdog else 0)
+        self._sync_supervision_reset(entering_op=new == OP)
         if new == INIT:
             self._mailbox_reset()
         elif old == INIT and new == PREOP:
@@ -410,6 +445,7 @@ class Esc:
         if self.state == OP:
             self._set_status(SAFEOP | AL_ERROR, code)
             self.outputs_fresh = False
+            self._sync_supervision_reset(entering_op=False)
             self.on_state(self, OP, SAFEOP, False)
 
     def emergency(self, error_code: int, error_register: int) -> None:
@@ -549,6 +585,8 @@ class Esc:
         self.mem[addr:end] = data
         if end >= stop:  # buffer complete
             self.outputs_fresh = True
+            if self.sync0_latching:
+                self._outputs_arrived()
             if control & 0x40:
                 self._wd_last = self.now()
                 self.mem[REG_WD_STATUS] |= 0x01
@@ -672,7 +710,11 @@ class Esc:
             if active and not self.sync0_active:
                 (self._sync0_start,) = struct.unpack_from("<Q", m, REG_DC_START0)
                 m[REG_DC_SYNC0_STATUS] &= 0xFE
+            if self.sync0_active and not active and self.sync0_latching and self.state == OP:
+                # the drive runs on SYNC0 and the events stopped (the SSC's bDcRunning = FALSE)
+                self.leave_op(AL_FATAL_SYNC_ERROR)
             self.sync0_active = active
+            self._next_sync0_ns = self._next_sync0_s = None
             if not active:
                 m[REG_DC_SYNC0_STATUS] &= 0xFE
 
@@ -726,7 +768,87 @@ class Esc:
         return self.pdo.record_from_outputs(data)
 
     def set_inputs(self, record: bytes) -> None:
-        """The drive's TxPDO record (transport/pdo.py) into SM3, in the mapped layout."""
+        """The drive's TxPDO record (transport/pdo.py) into SM3, in the mapped layout; with SYNC0
+        latching, kept for the next SYNC0 event."""
+        self._input_record = record
+        if not self.sync0_latching:
+            self._write_inputs(record)
+
+    def applied_outputs(self) -> bytes:
+        """The RxPDO record the drive acts on now: with SYNC0 latching, what it took at the last
+        SYNC0 event (zeros before the first one in OP); otherwise the SM2 buffer (outputs())."""
+        if self.sync0_latching and self.mem[REG_AL_STATUS] == OP:
+            return self._latched_record if self._latched_record is not None else self._zero_record
+        return self.outputs()
+
+    # -- SYNC0 events (real time, SYNC0 active) ----------------------------------------------------
+    @property
+    def sync0_latching(self) -> bool:
+        return self.sync_latching and self.sync0_active and self.desc.dc is not None
+
+    def next_sync0_s(self) -> float | None:
+        """When (monotonic s) the next SYNC0 event to act on is due, on this ESC's own system time
+        0x0910 (its drift and offset): start 0x0990 + k × cycle 0x09A0. None without SYNC0 latching."""
+        if not self.sync0_latching:
+            return None
+        if self._next_sync0_s is None:
+            cycle = self.sync0_cycle_ns
+            if cycle <= 0:
+                return None
+            now_s = self.now()
+            system_now = self.system_time_ns(now_s)
+            if self._next_sync0_ns is None:  # the first event from now on
+                ahead = max(0, system_now - self._sync0_start)
+                self._next_sync0_ns = self._sync0_start + -(-ahead // cycle) * cycle
+            rate = 1.0 + self.drift_ppm * 1e-6
+            self._next_sync0_s = now_s + (self._next_sync0_ns - system_now) * 1e-9 / rate
+        return self._next_sync0_s
+
+    def sync0_event(self) -> None:
+        """The SYNC0 event that is due: supervise (in OP, once outputs came), take the outputs, latch
+        the inputs. Events the server slept through are one event here (counted in sync0_skipped),
+        so a stall of the emulator is not counted against the master."""
+        cycle = self.sync0_cycle_ns
+        if self._next_sync0_ns is None or cycle <= 0:
+            return
+        passed = max(1, (self.system_time_ns(self.now()) - self._next_sync0_ns) // cycle + 1)
+        self.sync0_skipped += passed - 1
+        self._next_sync0_ns += passed * cycle
+        self._next_sync0_s = None
+        if self.state == OP and self._supervising:
+            if self._outputs_since_sync0:
+                self.sync_error_counter = max(0, self.sync_error_counter - 1)
+            else:
+                self.sm_event_missed += 1
+                if self.sync_error_counter <= self.sync_error_limit:
+                    self.sync_error_counter += SYNC_ERROR_STEP_MISS
+            self.sync_error = 0 < self.sync_error_limit <= self.sync_error_counter
+            if self.sync_error:
+                self.leave_op(AL_SYNC_ERROR)
+        self._outputs_since_sync0 = False
+        self._latched_record = self.outputs() if self.state == OP else None
+        if self._input_record is not None:
+            self._write_inputs(self._input_record)
+
+    def _outputs_arrived(self) -> None:
+        """Complete outputs in OP: fresh for the next SYNC0 event; too late for it when they came
+        less than the calc-and-copy time (0x1C32:06) before it."""
+        self._outputs_since_sync0 = True
+        self._supervising = True  # supervision starts with the first outputs in OP (as the SM watchdog)
+        if self._next_sync0_ns is not None:
+            ahead_ns = self._next_sync0_ns - self.system_time_ns()
+            if 0 <= ahead_ns < CALC_AND_COPY_NS:
+                self.cycle_time_too_small += 1
+
+    def _sync_supervision_reset(self, entering_op: bool) -> None:
+        self._supervising = False
+        self._outputs_since_sync0 = False
+        self._latched_record = None
+        if entering_op:  # a new start after the master acknowledged: the error counter starts at 0
+            self.sync_error_counter = 0
+            self.sync_error = False
+
+    def _write_inputs(self, record: bytes) -> None:
         data = self.pdo.inputs_from_record(record)
         sm = self._buffered_sm(write=False)
         start = sm[1] if sm is not None else self.desc.inputs_start

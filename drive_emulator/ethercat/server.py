@@ -12,7 +12,9 @@ Clocks:
 - realtime: the plant steps on its own deadline grid (period_s, absolute deadlines; missed ticks are
   skipped and counted in stats["skipped_ticks"], never caught up in a burst) with the latched
   outputs; frames are answered between steps. At a tick the frames already queued are read before
-  the SM watchdogs are judged, so a stall of the server itself is not blamed on the master.
+  the SM watchdogs are judged, so a stall of the server itself is not blamed on the master. Drives
+  with SYNC0 active act at their SYNC0 events (chain.sync0_events), which the loop also wakes for,
+  again after reading what is queued.
 Injected faults (faults.py) reach the chain; a delayed reply is held here until it is due.
 """
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 import logging
 import select
 import socket
+import struct
 import time
 
 from drive_emulator.ethercat.chain import CLOCKS, EscChain
@@ -29,6 +32,11 @@ from drive_emulator.ethercat.frame import ETHERTYPE_ECAT
 log = logging.getLogger("hil.ethercat")
 LOCKSTEP_POLL_S = 0.002
 RCVBUF_BYTES = 1 << 20
+# Kernel receive timestamps (Linux include/uapi/asm-generic/socket.h; not in Python's socket
+# module): when a frame reached the interface, so the ESCs see it then, not when Python woke up.
+SO_TIMESTAMPNS = 35
+SCM_TIMESTAMPNS = SO_TIMESTAMPNS
+TIMESPEC = struct.Struct("<qq")
 
 
 def open_socket(ifname: str) -> socket.socket:
@@ -39,6 +47,7 @@ def open_socket(ifname: str) -> socket.socket:
         raise PermissionError("raw EtherCAT socket needs CAP_NET_RAW (run as root)") from None
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         sock.bind((ifname, ETHERTYPE_ECAT))
     except OSError as error:
         sock.close()
@@ -77,6 +86,7 @@ class EthercatServer:
         self.sock = open_socket(ifname)
         self.stop_requested = False
         self._buf = bytearray(9216)  # a jumbo frame is received whole (and then rejected as malformed)
+        self._ancillary_size = socket.CMSG_SPACE(TIMESPEC.size)
 
     @property
     def stats(self):
@@ -88,7 +98,7 @@ class EthercatServer:
         view = memoryview(self._buf)
         while served < limit:
             try:
-                n = self.sock.recv_into(self._buf)
+                n, ancillary, _flags, _address = self.sock.recvmsg_into([self._buf], self._ancillary_size)
             except BlockingIOError:
                 break
             except InterruptedError:
@@ -105,7 +115,7 @@ class EthercatServer:
                 time.sleep(0.01)
                 break
             served += 1
-            reply = self.chain.handle_frame(view[:n])
+            reply = self.chain.handle_frame(view[:n], arrival_s=self._arrival_s(ancillary))
             if reply is not None and self.chain.reply_delay_s:
                 self._delayed.append((time.monotonic() + self.chain.reply_delay_s, reply))
             elif reply is not None:
@@ -116,6 +126,16 @@ class EthercatServer:
                     log.debug("send failed: %s", error)
             self.chain.finish_frame()  # the plant's work once the reply is on the wire
         return served
+
+    @staticmethod
+    def _arrival_s(ancillary) -> float | None:
+        """The kernel's receive time on the monotonic clock (None without one)."""
+        for level, kind, data in ancillary:
+            if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPNS and len(data) >= TIMESPEC.size:
+                seconds, nanoseconds = TIMESPEC.unpack_from(data)
+                now_monotonic, now_wall = time.monotonic(), time.time()
+                return min(now_monotonic, seconds + nanoseconds * 1e-9 - now_wall + now_monotonic)
+        return None
 
     def _send_delayed(self) -> float:
         """Send the held replies that are due; → seconds until the next one (1 s if none)."""
@@ -147,9 +167,15 @@ class EthercatServer:
                     self._serve_pending()
                 chain.poll()
                 continue
-            remaining_ns = deadline_ns - time.monotonic_ns()
+            now_ns = time.monotonic_ns()
+            sync0_in_s = chain.next_sync0_s() - now_ns / 1e9
+            if sync0_in_s <= 0:
+                self._serve_pending(limit=8)  # what is queued arrived before the event
+                chain.sync0_events()
+                continue
+            remaining_ns = deadline_ns - now_ns
             if remaining_ns > 0:
-                if self._wait(min(remaining_ns / 1e9, due_s)):
+                if self._wait(min(remaining_ns / 1e9, due_s, sync0_in_s)):
                     self._serve_pending(limit=8)
                 continue
             missed = (-remaining_ns) // period_ns
@@ -159,7 +185,7 @@ class EthercatServer:
             self._serve_pending(limit=8)  # what is queued first: then the watchdogs judge the master
             chain.step_plant()
             chain.poll()
-        return dict(chain.stats)
+        return {**chain.stats, **{k: sum(v) for k, v in chain.sync_counters().items()}}
 
     def stop(self) -> None:
         self.stop_requested = True

@@ -1,0 +1,177 @@
+"""SYNC0-timed drives in real time, through the unmodified pysoem master: DC drives
+(configs/profiles/hil_dc_drive.esi.xml) take their outputs and latch their inputs at their SYNC0
+events and supervise them as the EtherCAT Slave Stack Code does (+3 per SYNC0 without fresh
+outputs, -1 per good cycle, sync error at 0x10F1:02 = 4 → SAFE-OP + ERROR, AL status 0x001A
+"Synchronization error", ETG.1000.6 Table 11). Needs root (CI runs it as root).
+
+The SYNC0 cycle is 20 ms so that a master in Python, sending in the middle of each cycle, has
+±10 ms of slack: a well-fed chain then never misses on a loaded machine, and a starved one misses
+because it was starved, not because the machine was slow."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import pytest
+
+from drive_emulator.ethercat.testing import DC_DRIVE_ESI, VethBus
+
+pysoem = pytest.importorskip("pysoem")
+
+pytestmark = [
+    pytest.mark.root,
+    pytest.mark.skipif(os.geteuid() != 0, reason="needs root for veth pairs and raw sockets"),
+]
+
+N = 3
+CYCLE_NS = 20_000_000
+AL_SYNC_ERROR = 0x001A
+
+
+@pytest.fixture(autouse=True, scope="module")
+def patient_master():
+    """A loaded 2-core CI machine can answer later than SOEM's default 2 ms retry time."""
+    from transport.ethercat_link import SOEM_MIN_TIMEOUTS_US
+
+    timeouts = pysoem.settings.timeouts
+    saved = {name: getattr(timeouts, name) for name in SOEM_MIN_TIMEOUTS_US}
+    for name, value in SOEM_MIN_TIMEOUTS_US.items():
+        setattr(timeouts, name, value)
+    yield
+    for name, value in saved.items():
+        setattr(timeouts, name, value)
+
+
+def _u(data: bytes) -> int:
+    return int.from_bytes(data, "little")
+
+
+class Sync0Master:
+    """pysoem with DC: config_dc, dc_sync(True, CYCLE_NS) on every drive, and process data sent at
+    a chosen phase of the SYNC0 cycle, located from the reference clock's time that SOEM's FRMW
+    brings back in every process-data frame (master.dc_time)."""
+
+    def __init__(self, bus):
+        self.master = pysoem.Master()
+        self.master.open(bus.master_if)
+        assert self.master.config_init() == N
+        assert self.master.config_dc()
+        for slave in self.master.slaves:
+            slave.dc_sync(True, CYCLE_NS)
+        self.master.config_map()
+        assert self.master.state_check(pysoem.SAFEOP_STATE, 500_000) == pysoem.SAFEOP_STATE
+        self.start_ns = _u(self.master.slaves[0]._fprd(0x0990, 8, 50_000))
+        self.exchange()
+
+    def exchange(self) -> int:
+        # Taken before the send: on a veth pair the emulator (at a higher priority) may run
+        # inside the send call, and the call returns only after it has handled the frame.
+        sent_ns = time.monotonic_ns()
+        self.master.send_processdata()
+        wkc = self.master.receive_processdata(20_000)
+        if wkc > 0:  # the system time at the reference clock when the frame passed it, ≈ when sent
+            self.system_minus_monotonic_ns = self.master.dc_time - sent_ns
+        return wkc
+
+    def exchange_at(self, phase: float) -> int:
+        """The next process-data frame at `phase` (0..1) of a SYNC0 cycle."""
+        now = time.monotonic_ns() + self.system_minus_monotonic_ns
+        target = self.start_ns + int(phase * CYCLE_NS)
+        k = max(0, -(-(now - target) // CYCLE_NS))
+        due = target + k * CYCLE_NS - self.system_minus_monotonic_ns
+        while (gap := due - time.monotonic_ns()) > 0:
+            time.sleep(gap / 1e9 if gap > 200_000 else 0)
+        return self.exchange()
+
+    def to_op(self) -> None:
+        self.master.state = pysoem.OP_STATE
+        self.master.write_state()
+        for _ in range(50):
+            self.exchange_at(0.5)
+            if self.master.state_check(pysoem.OP_STATE, 1000) == pysoem.OP_STATE:
+                return
+        raise AssertionError(f"not OP: {[hex(s.al_status) for s in self.master.slaves]}")
+
+    def counters(self) -> list[tuple[int, int, int]]:
+        """0x1C32:0B SM event missed, :0C cycle time too small, :20 sync error, per drive (SDO)."""
+        return [
+            (_u(s.sdo_read(0x1C32, 0x0B)), _u(s.sdo_read(0x1C32, 0x0C)), _u(s.sdo_read(0x1C32, 0x20)))
+            for s in self.master.slaves
+        ]
+
+    def states(self) -> list[tuple[int, int]]:
+        self.master.read_state()
+        return [(s.state, s.al_status) for s in self.master.slaves]
+
+    def close(self) -> None:
+        self.master.state = pysoem.INIT_STATE | pysoem.STATE_ACK
+        self.master.write_state()
+        self.master.close()
+
+
+@pytest.fixture
+def realtime_master():
+    """This process at SCHED_FIFO just below the emulator's server (60): the time-sensitive loops
+    here are not preempted by the rest of a shared machine for tens of milliseconds."""
+    from hilbase.rt import prepare_realtime, restore
+
+    prepare_realtime(priority=59)
+    yield
+    restore()
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+@pytest.fixture(scope="module")
+def dc_realtime_bus():
+    with VethBus(n_drives=N, clock="realtime", esi_path=DC_DRIVE_ESI, rt_priority=60) as bus:
+        yield bus
+
+
+def test_a_well_fed_dc_chain_keeps_its_sync_counters_at_zero_and_a_starved_one_ends_in_0x001a(
+    dc_realtime_bus, realtime_master
+):
+    m = Sync0Master(dc_realtime_bus)
+    try:
+        assert _u(m.master.slaves[0].sdo_read(0x10F1, 2)) == 4  # sync error counter limit
+        m.to_op()
+        good = sum(m.exchange_at(0.5) == m.master.expected_wkc for _ in range(60))  # 1.2 s
+        assert good == 60
+        assert m.states() == [(pysoem.OP_STATE, 0)] * N
+        assert m.counters() == [(0, 0, 0)] * N
+        # The master stays connected (mailbox, state reads) but sends no process data: two SYNC0
+        # events without outputs (+3 +3 >= 4), well inside the 100 ms SM watchdog.
+        time.sleep(3 * CYCLE_NS / 1e9)
+        assert m.states() == [(pysoem.SAFEOP_STATE | pysoem.STATE_ERROR, AL_SYNC_ERROR)] * N
+        assert pysoem.al_status_code_to_string(AL_SYNC_ERROR) == "Synchronization error"
+        for missed, too_small, sync_error in m.counters():
+            assert missed >= 2 and too_small == 0 and sync_error == 1
+    finally:
+        m.close()
+
+
+def test_frames_too_close_to_sync0_count_and_half_the_rate_ends_in_a_sync_error(
+    dc_realtime_bus, realtime_master
+):
+    m = Sync0Master(dc_realtime_bus)
+    try:
+        m.to_op()
+        # Two frames a cycle for 100 cycles: one in the middle, one aimed 5..150 µs before SYNC0
+        # (swept, as the master's idea of the ESCs' time is off by some microseconds): those that
+        # arrive within the 20 µs calc-and-copy time (0x1C32:06) count in 0x1C32:0C. The middle
+        # one keeps every event fed, so nothing is missed.
+        for k in range(100):
+            m.exchange_at(0.5)
+            m.exchange_at(1.0 - (5 + 5 * (k % 30)) * 1e3 / CYCLE_NS)
+        assert m.states() == [(pysoem.OP_STATE, 0)] * N
+        counters = m.counters()
+        assert all(too_small > 0 and missed == 0 for missed, too_small, _ in counters), counters
+        # The wrong cycle: one frame every second SYNC0 (+3 -1 +3 >= 4).
+        for _ in range(4):
+            m.exchange_at(0.5)
+            time.sleep(CYCLE_NS / 1e9)
+        assert m.states() == [(pysoem.SAFEOP_STATE | pysoem.STATE_ERROR, AL_SYNC_ERROR)] * N
+        for missed, _, sync_error in m.counters():
+            assert missed >= 2 and sync_error == 1
+    finally:
+        m.close()
