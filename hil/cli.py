@@ -402,14 +402,9 @@ def cmd_bench(args) -> int:
         if args.json:
             print(json.dumps(result))
             return 0
-        e = result["ethercat"]
-        print(
-            f"EtherCAT LRW, {e['n_drives']} drives on a veth pair, clock {e['clock']}: {e['cycles']} cycles, "
-            f"round trip p50 {e['rtt_p50_us']:.1f} µs, p99 {e['rtt_p99_us']:.1f} µs, max {e['rtt_max_us']:.0f} µs; "
-            f"wake lateness p99 {e['wake_lateness_p99_us']:.1f} µs; 1 kHz overruns {e['overruns']} "
-            f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
-            f"WKC errors {e['wkc_errors']}"
-        )
+        from hil.ethercat_bench import format_result
+
+        print(format_result(result["ethercat"]))
         return 0
     from hil.console import StatusLine
 

@@ -6,6 +6,11 @@ deadlines against whatever serves the other end of `ifname` (the emulator on a v
 
 Round trip = send_processdata() + receive_processdata() wall time, in µs. Overrun = a cycle whose
 exchange ended after the next 1 ms deadline (that deadline is then skipped, not caught up).
+
+The floor, in the same run and over the same veth pair once the emulator has stopped: a bare
+echo process (raw socket, the frame sent straight back) at the emulator's priority, and on the
+master side a raw socket sending a frame of the LRW's length on the same 1 kHz pacing
+(bench_echo). result["rtt_over_echo_p50"] / ["rtt_over_echo_p99"] are the ratios.
 """
 
 from __future__ import annotations
@@ -17,6 +22,166 @@ import numpy as np
 from transport import cia402, pdo
 
 
+def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """exchange() on absolute 1/period deadlines (sleep, then spin the last 100 µs); a late
+    exchange skips the deadlines it overran. → (round trips µs, wake lateness µs, overruns, skipped)."""
+    n_max = int(seconds / period_s) + 1
+    rtt = np.empty(n_max)
+    lateness = np.empty(n_max)
+    overruns = skipped = count = 0
+    period_ns = int(period_s * 1e9)
+    start = time.monotonic_ns()
+    deadline = start + period_ns
+    end = start + int(seconds * 1e9)
+    while count < n_max:
+        now = time.monotonic_ns()
+        if now >= end:
+            break
+        if deadline - now > 150_000:
+            time.sleep((deadline - now - 100_000) / 1e9)
+        while time.monotonic_ns() < deadline:
+            pass
+        woke = time.monotonic_ns()
+        exchange()
+        done = time.monotonic_ns()
+        rtt[count] = (done - woke) / 1e3
+        lateness[count] = (woke - deadline) / 1e3
+        count += 1
+        deadline += period_ns
+        if done > deadline:
+            overruns += 1
+            missed = (done - deadline) // period_ns + 1
+            skipped += missed
+            deadline += missed * period_ns
+    return rtt[:count], lateness[:count], overruns, skipped
+
+
+def _rt_section(rt_priority: int | None):
+    """SCHED_FIFO for the measuring thread while the bench runs (root), undone after."""
+    import contextlib
+    import os
+
+    @contextlib.contextmanager
+    def section():
+        if rt_priority is None:
+            yield
+            return
+        from hilbase.rt import prepare_realtime, restore
+
+        prepare_realtime(priority=rt_priority)
+        try:
+            yield
+        finally:
+            restore()
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    return section()
+
+
+def echo_server_main(ifname: str, stop_event, ready_event, rt_priority: int | None) -> None:
+    """The floor's far end: every EtherCAT frame on `ifname` goes straight back (reply MAC)."""
+    import select
+
+    from drive_emulator.ethercat.frame import REPLY_SRC_MAC
+    from drive_emulator.ethercat.server import open_socket
+    from hilbase.rt import prepare_realtime
+
+    sock = open_socket(ifname)
+    prepare_realtime(priority=rt_priority)
+    buf = bytearray(9216)
+    view = memoryview(buf)
+    ready_event.set()
+    while not stop_event.is_set():
+        if not select.select([sock], [], [], 0.05)[0]:
+            continue
+        try:
+            n = sock.recv_into(buf)
+        except BlockingIOError:
+            continue
+        buf[6:12] = REPLY_SRC_MAC
+        sock.send(view[:n])
+    sock.close()
+
+
+def bench_echo(
+    master_if: str,
+    frame_bytes: int,
+    seconds: float,
+    period_s: float = 0.001,
+    rt_priority: int | None = None,
+    timeout_s: float = 0.02,
+) -> dict:
+    """Round trip of a `frame_bytes` EtherCAT frame from a raw socket on `master_if` to whatever
+    echoes it on the peer (echo_server_main), paced as bench_lrw."""
+    import select
+    import socket
+
+    from drive_emulator.ethercat import frame as fr
+
+    header = 14 + 2 + 10 + 2  # Ethernet, EtherCAT header, datagram header, working counter
+    request = fr.build_frame([(fr.Cmd.LRW, 0x80, 0, 0, bytes(max(1, frame_bytes - header)))])
+    sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(fr.ETHERTYPE_ECAT))
+    sock.bind((master_if, fr.ETHERTYPE_ECAT))
+    sock.setblocking(False)
+    lost = 0
+    buf = bytearray(9216)
+
+    def exchange():
+        nonlocal lost
+        sock.send(request)
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            if not select.select([sock], [], [], left)[0]:
+                break
+            try:
+                n, address = sock.recvfrom_into(buf)
+            except BlockingIOError:
+                continue
+            if address[2] != socket.PACKET_OUTGOING and buf[6:12] == fr.REPLY_SRC_MAC and n >= len(request):
+                return
+        lost += 1
+
+    try:
+        with _rt_section(rt_priority):
+            rtt, _lateness, _overruns, _skipped = _paced(seconds, period_s, exchange)
+    finally:
+        sock.close()
+    return {
+        "frame_bytes": len(request),
+        "cycles": len(rtt),
+        "rtt_p50_us": float(np.percentile(rtt, 50)) if len(rtt) else None,
+        "rtt_p99_us": float(np.percentile(rtt, 99)) if len(rtt) else None,
+        "rtt_max_us": float(rtt.max()) if len(rtt) else None,
+        "lost": lost,
+    }
+
+
+def echo_veth(master_if: str, emulator_if: str, frame_bytes: int, seconds: float, rt_priority: int | None):
+    """bench_echo against an echo process on `emulator_if` (spawned, like the emulator's server)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    stop, ready = ctx.Event(), ctx.Event()
+    process = ctx.Process(
+        target=echo_server_main,
+        name="hil-ethercat-echo",
+        daemon=True,
+        args=(emulator_if, stop, ready, rt_priority),
+    )
+    process.start()
+    try:
+        if not ready.wait(30):
+            raise RuntimeError(f"echo process did not come up on {emulator_if}")
+        return bench_echo(
+            master_if, frame_bytes, seconds, rt_priority=None if rt_priority is None else rt_priority - 1
+        )
+    finally:
+        stop.set()
+        process.join(5)
+        if process.is_alive():
+            process.terminate()
+
+
 def bench_lrw(
     ifname: str, n_drives: int, seconds: float, period_s: float = 0.001, rt_priority: int | None = None
 ) -> dict:
@@ -25,53 +190,26 @@ def bench_lrw(
     from transport.ethercat_link import EthercatLink
 
     link = EthercatLink(ifname, n_drives)
-    link.open()
-    if rt_priority is not None:
-        import os
-
-        from hilbase.rt import prepare_realtime, restore
-
-        prepare_realtime(priority=rt_priority)
     rx = pdo.rx_image(n_drives)
     rx["mode"] = cia402.MODE_CST
-    n_max = int(seconds / period_s) + 1
-    rtt = np.empty(n_max)
-    lateness = np.empty(n_max)
-    overruns = skipped = wkc_errors = count = 0
-    period_ns = int(period_s * 1e9)
-    try:
-        start = time.monotonic_ns()
-        deadline = start + period_ns
-        end = start + int(seconds * 1e9)
-        while count < n_max:
-            now = time.monotonic_ns()
-            if now >= end:
-                break
-            if deadline - now > 150_000:
-                time.sleep((deadline - now - 100_000) / 1e9)
-            while time.monotonic_ns() < deadline:
-                pass
-            woke = time.monotonic_ns()
-            try:
-                link.exchange(rx)
-            except LinkError:
-                wkc_errors += 1
-            done = time.monotonic_ns()
-            rtt[count] = (done - woke) / 1e3
-            lateness[count] = (woke - deadline) / 1e3
-            count += 1
-            deadline += period_ns
-            if done > deadline:
-                overruns += 1
-                missed = (done - deadline) // period_ns + 1
-                skipped += missed
-                deadline += missed * period_ns
-    finally:
-        link.close()
-        if rt_priority is not None:
-            restore()
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    r = rtt[:count]
+    wkc_errors = 0
+
+    def exchange():
+        nonlocal wkc_errors
+        try:
+            link.exchange(rx)
+        except LinkError:
+            wkc_errors += 1
+
+    # Real-time set-up first: it takes longer than the drives' 100 ms SM watchdog (gc, mlockall),
+    # which runs from the first frame in OP (before, every cycle of the bench was a WKC error).
+    with _rt_section(rt_priority):
+        link.open()
+        try:
+            r, lateness, overruns, skipped = _paced(seconds, period_s, exchange)
+        finally:
+            link.close()
+    count = len(r)
     return {
         "n_drives": n_drives,
         "cycles": count,
@@ -79,7 +217,7 @@ def bench_lrw(
         "rtt_p50_us": float(np.percentile(r, 50)) if count else None,
         "rtt_p99_us": float(np.percentile(r, 99)) if count else None,
         "rtt_max_us": float(r.max()) if count else None,
-        "wake_lateness_p99_us": float(np.percentile(lateness[:count], 99)) if count else None,
+        "wake_lateness_p99_us": float(np.percentile(lateness, 99)) if count else None,
         "overruns": overruns,
         "skipped_deadlines": skipped,
         "wkc_errors": wkc_errors,
@@ -98,6 +236,13 @@ def bench_veth(
             bus.master_if, n_drives, seconds, rt_priority=None if rt_priority is None else rt_priority - 1
         )
         stats = bus.stop() or {}
+        # The floor on the same pair: the LRW's frame (Ethernet + EtherCAT headers, one datagram
+        # with every drive's outputs and inputs) bounced by a bare echo, as long as the LRW bench.
+        lrw_frame_bytes = 14 + 2 + 10 + n_drives * (pdo.RXPDO.itemsize + pdo.TXPDO.itemsize) + 2
+        echo = echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority)
+    result["echo"] = echo
+    result["rtt_over_echo_p50"] = _ratio(result["rtt_p50_us"], echo["rtt_p50_us"])
+    result["rtt_over_echo_p99"] = _ratio(result["rtt_p99_us"], echo["rtt_p99_us"])
     result["clock"] = clock
     result["rt_priority"] = rt_priority
     result["server"] = {
@@ -105,6 +250,29 @@ def bench_veth(
         for k in ("frames", "malformed", "duplicates", "plant_steps", "skipped_ticks", "watchdog_trips")
     }
     return result
+
+
+def _ratio(a, b):
+    return None if a is None or not b else a / b
+
+
+def format_result(e: dict) -> str:
+    """The one-line report of bench_veth (hil bench --transport ethercat)."""
+    line = (
+        f"EtherCAT LRW, {e['n_drives']} drives on a veth pair, clock {e['clock']}: {e['cycles']} cycles, "
+        f"round trip p50 {e['rtt_p50_us']:.1f} µs, p99 {e['rtt_p99_us']:.1f} µs, max {e['rtt_max_us']:.0f} µs; "
+        f"wake lateness p99 {e['wake_lateness_p99_us']:.1f} µs; 1 kHz overruns {e['overruns']} "
+        f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
+        f"WKC errors {e['wkc_errors']}"
+    )
+    echo = e.get("echo")
+    if echo and echo.get("rtt_p50_us") is not None:
+        line += (
+            f"\nfloor, bare raw-socket echo of the same {echo['frame_bytes']}-byte frame on the same pair: "
+            f"p50 {echo['rtt_p50_us']:.1f} µs, p99 {echo['rtt_p99_us']:.1f} µs, max {echo['rtt_max_us']:.0f} µs "
+            f"({echo['lost']} lost); LRW ÷ echo: p50 {e['rtt_over_echo_p50']:.2f}×, p99 {e['rtt_over_echo_p99']:.2f}×"
+        )
+    return line
 
 
 if __name__ == "__main__":  # python -m hil.ethercat_bench [seconds] [clock] [rt_priority]

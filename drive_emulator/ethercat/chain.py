@@ -130,6 +130,7 @@ class EscChain:
         self._plans: dict[tuple[int, int], tuple[list, list]] = {}
         self._plan_generation = 0
         self._step_due = False  # lockstep: a plant step owed for the outputs of the last frame
+        self._outputs_due = False  # realtime: the last frame's outputs still to hand to the drives
         self._last_request: bytes | None = None
         self._last_reply: bytes | None = None
         self._last_time = 0.0
@@ -200,6 +201,7 @@ class EscChain:
 
     def step_plant(self) -> None:
         """Realtime clock: one period with the latched outputs, then fresh inputs."""
+        self.finish_frame()
         self.emulator.step()
         self.stats["plant_steps"] += 1
         self.refresh_inputs()
@@ -260,14 +262,20 @@ class EscChain:
 
     # -- frames -----------------------------------------------------------------------------------
     def finish_frame(self) -> None:
-        """Lockstep: the plant period owed for the outputs the last frame completed, with them; the
-        inputs it samples go into SM3 for the next frame (a real ESC answers from its buffers at
-        once and the drive works between frames). The server calls this after sending the reply;
-        handle_frame calls it first if nobody did, so the order is the same either way."""
+        """The drives' work for the last frame, once its reply is out (a real ESC answers from its
+        buffers at once and the drive works between frames). Lockstep: the plant period owed for
+        the outputs the frame completed, with them; the inputs it samples go into SM3 for the next
+        frame. Realtime: the outputs handed to the drives (emulator.set_outputs). The server calls
+        this after sending the reply; handle_frame calls it first if nobody did, and step_plant
+        and poll too, so the order is the same either way."""
         if self._step_due:
             self._step_due = False
             self._set_inputs(self.emulator.exchange(self._rx_records()))
             self.stats["plant_steps"] += 1
+        elif self._outputs_due:
+            self._outputs_due = False
+            self._outputs_changed = False
+            self.emulator.set_outputs(self._rx_records())
 
     def handle_frame(self, frame, arrival_s: float | None = None) -> bytes | None:
         """`arrival_s`: when the frame reached the interface (the server's kernel timestamp, on
@@ -305,8 +313,7 @@ class EscChain:
                 fresh |= self._datagram(d, buf)
             self.poll(now)
             if fresh and self.clock == "realtime":
-                self.emulator.set_outputs(self._rx_records())
-                self._outputs_changed = False
+                self._outputs_due = True  # handed to the drives after the reply (finish_frame)
         except Exception:  # never let one frame take the server down
             self.stats["errors"] += 1
             log.exception("frame processing failed; frame dropped")

@@ -625,6 +625,11 @@ class Esc:
 
     # -- registers --------------------------------------------------------------------------------
     def _write_registers(self, addr: int, end: int, data) -> None:
+        if addr == REG_DC_SYSTIME and end <= REG_DC_SYSTIME + 8:
+            # SOEM's FRMW in every process-data frame: read-only bytes, the write only steers the
+            # clock (what the general path below ends up doing, without its per-byte mask)
+            self._dc_write(addr, end, data)
+            return
         mem = self.mem
         ro = READ_ONLY[addr:end]
         if any(ro):
