@@ -131,6 +131,7 @@ class EscChain:
         self._plan_generation = 0
         self._step_due = False  # lockstep: a plant step owed for the outputs of the last frame
         self._outputs_due = False  # realtime: the last frame's outputs still to hand to the drives
+        self._fresh_outputs = False  # realtime: see take_fresh_outputs
         self._last_request: bytes | None = None
         self._last_reply: bytes | None = None
         self._last_time = 0.0
@@ -261,6 +262,11 @@ class EscChain:
                 self.emulator.set_outputs(self._rx_records())
 
     # -- frames -----------------------------------------------------------------------------------
+    def take_fresh_outputs(self) -> bool:
+        """Realtime: whether a frame since the last call completed a drive's outputs."""
+        fresh, self._fresh_outputs = self._fresh_outputs, False
+        return fresh
+
     def finish_frame(self) -> None:
         """The drives' work for the last frame, once its reply is out (a real ESC answers from its
         buffers at once and the drive works between frames). Lockstep: the plant period owed for
@@ -314,6 +320,7 @@ class EscChain:
             self.poll(now)
             if fresh and self.clock == "realtime":
                 self._outputs_due = True  # handed to the drives after the reply (finish_frame)
+                self._fresh_outputs = True
         except Exception:  # never let one frame take the server down
             self.stats["errors"] += 1
             log.exception("frame processing failed; frame dropped")

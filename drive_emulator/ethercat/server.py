@@ -11,7 +11,9 @@ Clocks:
   the SM watchdog and stop requests;
 - realtime: the plant steps on its own deadline grid (period_s, absolute deadlines; missed ticks are
   skipped and counted in stats["skipped_ticks"], never caught up in a burst) with the latched
-  outputs; frames are answered between steps. At a tick the frames already queued are read before
+  outputs; frames are answered between steps, and a frame with fresh outputs is followed, once
+  answered, by the step of the tick due within the next period (at most one period early, one step
+  per tick, counted in stats["early_steps"]), so the next frame finds the server idle. At a tick the frames already queued are read before
   the SM watchdogs are judged, so a stall of the server itself is not blamed on the master. Drives
   with SYNC0 active act at their SYNC0 events (chain.sync0_events), which the loop also wakes for,
   again after reading what is queued.
@@ -177,6 +179,14 @@ class EthercatServer:
             if remaining_ns > 0:
                 if self._wait(min(remaining_ns / 1e9, due_s, sync0_in_s)):
                     self._serve_pending(limit=8)
+                    if chain.take_fresh_outputs() and deadline_ns - time.monotonic_ns() <= period_ns:
+                        # Answered; now the period that is due before the next frame, at most one
+                        # period early: the drives work between frames (a frame then does not
+                        # wait for a plant step), and the plant still steps once per tick.
+                        deadline_ns += period_ns
+                        chain.stats["early_steps"] += 1
+                        chain.step_plant()
+                        chain.poll()
                 continue
             missed = (-remaining_ns) // period_ns
             if missed:
