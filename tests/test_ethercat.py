@@ -267,6 +267,20 @@ def test_lrw_round_trip_bench_runs_at_1khz():
     print("\nLRW bench (lockstep, 6 drives, 1 s):", result)
 
 
+def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pair():
+    """What `hil bench --transport ethercat` runs: real time, SCHED_FIFO, and the floor beside it."""
+    from hil.ethercat_bench import bench_veth, format_result
+
+    result = bench_veth(N, seconds=1.0, clock="realtime", rt_priority=80)
+    # Before, the master's real-time set-up ran after OP and outlasted the 100 ms SM watchdog: every
+    # cycle a working-counter error against drives in SAFE-OP.
+    assert result["cycles"] > 100 and result["wkc_errors"] < result["cycles"] // 10
+    echo = result["echo"]
+    assert echo["cycles"] > 100 and echo["lost"] < echo["cycles"] // 10 and echo["frame_bytes"] == 160
+    assert result["rtt_over_echo_p50"] == result["rtt_p50_us"] / echo["rtt_p50_us"]
+    print("\n" + format_result(result))
+
+
 def test_emulator_end_in_a_network_namespace():
     from drive_emulator.ethercat.veth import list_netns
 
