@@ -137,6 +137,7 @@ def test_link_maps_pdos_reaches_op_and_enables_the_drives_over_pdo(bus):
         rx = pdo.rx_image(N)
         rx["mode"] = cia402.MODE_CST
         rx["controlword"] = 0x06
+        link.exchange(rx)  # answered from the ESCs' buffers before the shutdown acts (chain.py)
         tx = link.exchange(rx)
         assert all(
             cia402.state_from_statusword(int(s)) == cia402.State.READY_TO_SWITCH_ON for s in tx["statusword"]
@@ -264,6 +265,20 @@ def test_lrw_round_trip_bench_runs_at_1khz():
     # paced at 1 kHz, back to back when late: a slow machine completes fewer (419 seen on CI)
     assert result["cycles"] > 100 and result["rtt_p50_us"] < 2000
     print("\nLRW bench (lockstep, 6 drives, 1 s):", result)
+
+
+def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pair():
+    """What `hil bench --transport ethercat` runs: real time, SCHED_FIFO, and the floor beside it."""
+    from hil.ethercat_bench import bench_veth, format_result
+
+    result = bench_veth(N, seconds=1.0, clock="realtime", rt_priority=80)
+    # Before, the master's real-time set-up ran after OP and outlasted the 100 ms SM watchdog: every
+    # cycle a working-counter error against drives in SAFE-OP.
+    assert result["cycles"] > 100 and result["wkc_errors"] < result["cycles"] // 10
+    echo = result["echo"]
+    assert echo["cycles"] > 100 and echo["lost"] < echo["cycles"] // 10 and echo["frame_bytes"] == 160
+    assert result["rtt_over_echo_p50"] == result["rtt_p50_us"] / echo["rtt_p50_us"]
+    print("\n" + format_result(result))
 
 
 def test_emulator_end_in_a_network_namespace():
