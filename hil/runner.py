@@ -218,14 +218,21 @@ def load_model(scenario: Scenario, source: str | None = None) -> tuple[RigidBody
     return RigidBodyModel.from_urdf(scenario.urdf_path), "urdf (nominal)"
 
 
-def scenario_law(scenario: Scenario, controller: str, model: RigidBodyModel, clock: str | None = None):
-    """The law with the scenario's gains, its observer paired with the loop's command delay."""
+def scenario_law(
+    scenario: Scenario,
+    controller: str,
+    model: RigidBodyModel,
+    clock: str | None = None,
+    transport: str | None = None,
+):
+    """The law with the scenario's gains, its observer paired with the loop's command delay (which
+    depends on the clock and, in lockstep, on the transport: hil.config.CycleOptions)."""
     return make_law(
         controller,
         model,
         scenario.period_s,
         scenario.controller_gains(controller),
-        input_delay_steps=scenario.cycle.observer_delay_cycles(clock),
+        input_delay_steps=scenario.cycle.observer_delay_cycles(clock, transport),
     )
 
 
@@ -606,7 +613,7 @@ def run_experiment(
     if reference is None:
         reference = build_reference(scenario.urdf_path, scenario.flange_frame, trajectory, period_s)
     model, model_name = load_model(scenario, model_source)
-    law = scenario_law(scenario, controller, model, clock)
+    law = scenario_law(scenario, controller, model, clock, transport)
     com = payload_com_m if payload_com_m is not None else experiment.get("payload_com_m")
     if log_path is None:
         log_dir = Path(experiment.get("log_dir", "logs"))

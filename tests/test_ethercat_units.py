@@ -356,18 +356,10 @@ def test_sdo_expedited_normal_segmented_and_aborts(chain, emulator):
     assert struct.unpack_from("<I", reply, 12)[0] == 0x06090030
     reply = request(struct.pack("<HBHBI", 0x2000, 0x2B, cia402.STATUSWORD, 0, 1))
     assert struct.unpack_from("<I", reply, 12)[0] == 0x06010002
-    # complete access: the whole of 0x1C12 (subindex 0 padded to 16 bits, then the PDO index), and
-    # the aborts of a single-entry object and of a subindex other than 0/1
+    # complete access: this CST drive does not advertise it (SII CoE details), so it refuses it
+    # (the DC profile serves it: test_complete_access_segmented_both_ways_gaps_and_a_server_without_it)
     reply = request(struct.pack("<HBHBI", 0x2000, 0x50, 0x1C12, 0, 0))
-    assert reply[8] & 0x10 and reply[8] & 0x02 and reply[12:16] == b"\x01\x00\x00\x16"
-    assert (
-        struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x50, 0x6041, 0, 0)), 12)[0]
-        == 0x06010000
-    )
-    assert (
-        struct.unpack_from("<I", request(struct.pack("<HBHBI", 0x2000, 0x50, 0x1C12, 2, 0)), 12)[0]
-        == 0x06010000
-    )
+    assert reply[8] == 0x80 and struct.unpack_from("<I", reply, 12)[0] == 0x06010000
     # segmented upload: 200 bytes = 112 in the initiate response + 88 in one segment
     reply = request(_upload(LONG_STRING_INDEX, 0))
     assert reply[8] == 0x41 and struct.unpack_from("<I", reply, 12)[0] == 200

@@ -161,5 +161,7 @@ def test_observer_pairing_follows_the_loop_delay():
     model = RigidBodyModel.from_urdf(scenario.urdf_path)
     assert scenario_law(scenario, "ppc_stdo", model, "lockstep").input_delay_steps == 2
     assert scenario_law(scenario, "ppc_stdo", model, "realtime").input_delay_steps == 3
+    # `hil run --transport ethercat` on a ZeroMQ scenario: the ESCs answer before the plant steps
+    assert scenario_law(scenario, "ppc_stdo", model, "lockstep", "ethercat").input_delay_steps == 3
     scenario.cycle = dataclasses.replace(scenario.cycle, pipelined=False)  # [cycle].pipelined = false
     assert scenario_law(scenario, "ppc_stdo", model, "realtime").input_delay_steps == 2

@@ -50,6 +50,7 @@ import numpy as np
 from drive_emulator.ethercat import frame as fr
 from drive_emulator.ethercat.coe import CoeServer
 from drive_emulator.ethercat.device import (
+    COE_DETAILS_COMPLETE_ACCESS,
     coupler_description,
     drive_description,
     io_description,
@@ -118,7 +119,12 @@ class EscChain:
                 od = io_dictionary(self._io_inputs) if kind == "io" else ObjectDictionary()
             else:
                 raise ValueError(f"bus layout slave {position}: kind {kind!r}; expected drive, coupler or io")
-            coe = CoeServer(od, desc.mbx_in[1], drive=drive - 1 if kind == "drive" else None)
+            coe = CoeServer(
+                od,
+                desc.mbx_in[1],
+                drive=drive - 1 if kind == "drive" else None,
+                complete_access=bool(desc.coe_details & COE_DETAILS_COMPLETE_ACCESS),  # as its SII says
+            )
             esc = Esc(position, len(kinds), desc, sii, coe, now=now)
             esc.on_state = self._state_changed
             esc.on_mapping = self._drop_plans

@@ -346,10 +346,16 @@ class Esc:
         return struct.unpack_from("<H", self.mem, REG_AL_CODE)[0]
 
     def _set_status(self, status: int, code: int) -> None:
-        if self.mem[REG_AL_STATUS] != status:
+        changed = self.mem[REG_AL_STATUS] != status
+        if changed:
             self.on_mapping()
         self.mem[REG_AL_STATUS] = status
         struct.pack_into("<H", self.mem, REG_AL_CODE, code)
+        if changed and self._input_record is not None:
+            # The inputs in the layout now in force (a remap in PRE-OP takes effect here): with
+            # SYNC0 latching the next latch is up to SOEM's 100 ms start delay away, and a frame
+            # before it read the buffer in the old layout (a joint at 127 rad, seen by hil run).
+            self._write_inputs(self._input_record)
 
     def _al_control(self) -> None:
         value = self.mem[REG_AL_CONTROL]
