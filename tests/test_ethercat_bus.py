@@ -569,9 +569,13 @@ def test_hil_run_realtime_follows_sync0_and_reports_phase_and_sync_counters(tmp_
     # This shared 2-core machine's Python master misses SYNC0 windows now and then (two in a row
     # trip the default limit of 4 at +3 a miss: SAFE-OP + 0x001A, seen here with a sweep beside
     # it); the drives tolerate more here, through the startup SDO a user would write.
-    bus = (repo / "configs" / "arm6" / "bus_dc.toml").read_text().replace(
-        "assign_activate = 0x0300\n",
-        'assign_activate = 0x0300\nsdo = [{ index = 0x10F1, sub_index = 2, type = "uint16", value = 60000 }]\n',
+    bus = (
+        (repo / "configs" / "arm6" / "bus_dc.toml")
+        .read_text()
+        .replace(
+            "assign_activate = 0x0300\n",
+            'assign_activate = 0x0300\nsdo = [{ index = 0x10F1, sub_index = 2, type = "uint16", value = 60000 }]\n',
+        )
     )
     (tmp_path / "bus_dc_tolerant.toml").write_text(bus)
     scenario = tmp_path / "dc_rt.toml"
