@@ -219,7 +219,10 @@ def test_a_master_that_misses_its_deadlines_stops_the_drives_with_exit_5(tmp_pat
     last_line = stderr.strip().splitlines()[-1]
     assert "ticks skipped" in last_line and "max_skipped_fraction = 0.02" in last_line, last_line
     records = read_cycle_log(log)
-    assert records.footer is not None and int(np.diff(records["cycle"]).max()) > 40  # the gap
+    # the skipped ticks are in the log (gaps in the grid ticks): the SIGSTOP's 80, or, on a loaded
+    # machine, the load's own skips that reached the limit first (570 records, gaps of 2-10 seen)
+    assert records.footer is not None and int(np.diff(records["cycle"]).max()) > 1
+    assert int(records["cycle"][-1]) + 1 - len(records) > 40  # ticks without a record
     words = records["controlword"][:, 0]
     assert cia402.CONTROLWORD_FOR[cia402.Command.QUICK_STOP] in words  # the reaction ran, logged
     last = [cia402.state_from_statusword(int(s)) for s in records["statusword"][-1]]

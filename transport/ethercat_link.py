@@ -108,6 +108,7 @@ REG_SYNC0_CYCLE = 0x09A0  # SYNC0 cycle time, u32 ns
 STATE_READ_ATTEMPTS = 5
 EMERGENCIES_PER_SLAVE = 8  # read at most this many from one mailbox after a fault
 SOEM_MIN_TIMEOUTS_US = {"ret": 50_000, "eeprom": 200_000, "tx_mailbox": 200_000}
+CONFIG_INIT_ATTEMPTS = 3  # enumeration tried again 0.2 s later when nobody answered
 SDO_ATTEMPTS = 3  # an SDO whose frame was lost is tried again (a loaded host or a noisy line)
 RX_SIZE = pdo.RXPDO.itemsize
 TX_SIZE = pdo.TXPDO.itemsize
@@ -263,7 +264,13 @@ class EthercatLink:
 
     def _config_init(self) -> None:
         master = self._open_master()
-        found = master.config_init(release_gil=self.release_gil)
+        # A slave still booting (or a bus stalled for a moment) misses SOEM's enumeration
+        # timeouts: ask again before calling the line empty (seen once in 600 tests here, -1).
+        for _ in range(CONFIG_INIT_ATTEMPTS):
+            found = master.config_init(release_gil=self.release_gil)
+            if found > 0:
+                break
+            time.sleep(0.2)
         if found <= 0:
             raise LinkError(
                 f"{self.ifname}: no EtherCAT slave answered (config_init returned {found}); "
