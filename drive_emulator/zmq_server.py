@@ -265,6 +265,10 @@ class EmulatorService:
 
     # -- loop --------------------------------------------------------------------------------------
     def _watchdog(self, now_s: float) -> None:
+        # A stop since the loop last looked (SIGSTOP between reading the queue and this check: the
+        # outputs sent meanwhile are queued, unread) is the server's own stall, not the master's
+        # silence (CI saw 0x8130 after a 300 ms SIGSTOP once in ~600 tests).
+        self._own_stall()
         config = self.emulator.config
         timeout_s = (
             config.lockstep_watchdog_timeout_s if self.clock == "lockstep" else config.watchdog_timeout_s

@@ -93,12 +93,17 @@ class Sync0Master:
                 return
         raise AssertionError(f"not OP: {[hex(s.al_status) for s in self.master.slaves]}")
 
-    def counters(self) -> list[tuple[int, int, int]]:
-        """0x1C32:0B SM event missed, :0C cycle time too small, :20 sync error, per drive (SDO)."""
-        return [
-            (_u(s.sdo_read(0x1C32, 0x0B)), _u(s.sdo_read(0x1C32, 0x0C)), _u(s.sdo_read(0x1C32, 0x20)))
-            for s in self.master.slaves
-        ]
+    def counters(self, fed: bool = False) -> list[tuple[int, int, int]]:
+        """0x1C32:0B SM event missed, :0C cycle time too small, :20 sync error, per drive (SDO).
+        ``fed``: a process-data frame before each read, or the reads themselves (18 mailbox round
+        trips, more than a SYNC0 cycle on a slow machine: CI saw it) starve the drives they count."""
+
+        def read(slave, sub: int) -> int:
+            if fed:
+                self.exchange_at(0.5)
+            return _u(slave.sdo_read(0x1C32, sub))
+
+        return [(read(s, 0x0B), read(s, 0x0C), read(s, 0x20)) for s in self.master.slaves]
 
     def states(self) -> list[tuple[int, int]]:
         self.master.read_state()
@@ -138,7 +143,7 @@ def test_a_well_fed_dc_chain_keeps_its_sync_counters_at_zero_and_a_starved_one_e
         good = sum(m.exchange_at(0.5) == m.master.expected_wkc for _ in range(60))  # 1.2 s
         assert good == 60
         assert m.states() == [(pysoem.OP_STATE, 0)] * N
-        assert m.counters() == [(0, 0, 0)] * N
+        assert m.counters(fed=True) == [(0, 0, 0)] * N
         # The master stays connected (mailbox, state reads) but sends no process data: two SYNC0
         # events without outputs (+3 +3 >= 4), well inside the 100 ms SM watchdog.
         time.sleep(3 * CYCLE_NS / 1e9)
@@ -164,7 +169,7 @@ def test_frames_too_close_to_sync0_count_and_half_the_rate_ends_in_a_sync_error(
             m.exchange_at(0.5)
             m.exchange_at(1.0 - (5 + 5 * (k % 30)) * 1e3 / CYCLE_NS)
         assert m.states() == [(pysoem.OP_STATE, 0)] * N
-        counters = m.counters()
+        counters = m.counters(fed=True)
         assert all(too_small > 0 and missed == 0 for missed, too_small, _ in counters), counters
         # The wrong cycle: one frame every second SYNC0 (+3 -1 +3 >= 4).
         for _ in range(4):
