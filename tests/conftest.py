@@ -249,6 +249,22 @@ def veth_pair():
         remove_veth(master, drives)
 
 
+@pytest.fixture(scope="module")
+def patient_soem():
+    """SOEM's timeouts raised to transport.ethercat_link's minimum for a module's tests: a loaded
+    2-core CI machine can answer later than SOEM's default 2 ms retry time."""
+    pysoem = pytest.importorskip("pysoem")
+    from transport.ethercat_link import SOEM_MIN_TIMEOUTS_US
+
+    timeouts = pysoem.settings.timeouts
+    saved = {name: getattr(timeouts, name) for name in SOEM_MIN_TIMEOUTS_US}
+    for name, value in SOEM_MIN_TIMEOUTS_US.items():
+        setattr(timeouts, name, value)
+    yield
+    for name, value in saved.items():
+        setattr(timeouts, name, value)
+
+
 def start_ethercat_emulator(drives_if: str, *args: str) -> subprocess.Popen:
     """`hil emulate --transport ethercat` on the drives' side of a veth pair, ready once its
     banner is out and its socket bound; stop it with SIGINT."""

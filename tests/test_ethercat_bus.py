@@ -15,26 +15,13 @@ from transport import cia402
 pysoem = pytest.importorskip("pysoem")
 
 pytestmark = [
+    pytest.mark.usefixtures("patient_soem"),
     pytest.mark.root,
     pytest.mark.skipif(os.geteuid() != 0, reason="needs root for veth pairs and raw sockets"),
 ]
 
 N = 3
 CYCLE_NS = 1_000_000
-
-
-@pytest.fixture(autouse=True, scope="module")
-def patient_master():
-    """A loaded 2-core CI machine can answer later than SOEM's default 2 ms retry time."""
-    from transport.ethercat_link import SOEM_MIN_TIMEOUTS_US
-
-    timeouts = pysoem.settings.timeouts
-    saved = {name: getattr(timeouts, name) for name in SOEM_MIN_TIMEOUTS_US}
-    for name, value in SOEM_MIN_TIMEOUTS_US.items():
-        setattr(timeouts, name, value)
-    yield
-    for name, value in saved.items():
-        setattr(timeouts, name, value)
 
 
 def _fprd(slave, address: int, size: int) -> bytes:

@@ -25,6 +25,7 @@ pysoem = pytest.importorskip("pysoem")
 # tested deterministically with a fake clock in tests/test_ethercat_units.py. Not marked root:
 # HIL_REQUIRE_ROOT_TESTS would remove the skip.
 pytestmark = [
+    pytest.mark.usefixtures("patient_soem"),
     pytest.mark.skipif(
         os.environ.get("HIL_REALTIME_SOAK") != "1" or os.geteuid() != 0,
         reason="opt-in: timing on the wire (HIL_REALTIME_SOAK=1, as root); see the comment above",
@@ -34,20 +35,6 @@ pytestmark = [
 N = 3
 CYCLE_NS = 20_000_000
 AL_SYNC_ERROR = 0x001A
-
-
-@pytest.fixture(autouse=True, scope="module")
-def patient_master():
-    """A loaded 2-core CI machine can answer later than SOEM's default 2 ms retry time."""
-    from transport.ethercat_link import SOEM_MIN_TIMEOUTS_US
-
-    timeouts = pysoem.settings.timeouts
-    saved = {name: getattr(timeouts, name) for name in SOEM_MIN_TIMEOUTS_US}
-    for name, value in SOEM_MIN_TIMEOUTS_US.items():
-        setattr(timeouts, name, value)
-    yield
-    for name, value in saved.items():
-        setattr(timeouts, name, value)
 
 
 # SYNC0 events a well-fed chain may miss in a test: the master's stalls, not the ESCs' (CI saw 1-3)
