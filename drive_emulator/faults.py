@@ -258,7 +258,8 @@ class FaultSchedule:
     DriveEmulator and tells the server what to do with a frame (pass, drop, delay, stall).
 
     A server calls begin() when a session begins, on_cycle(k) for each process-data request of the
-    session (k = its cycle in the session, counted from 0), and frame_verdict() for every frame or
+    session (k = its cycle in the session, counted from 0: the master's cycles in lockstep, the
+    plant's in real time), and frame_verdict() for every frame or
     message (process data or not) to learn whether it is lost."""
 
     def __init__(self, faults: list[Fault], emulator, log: FaultLog | None = None, transport: str = "zmq"):

@@ -98,6 +98,7 @@ class EmulatorService:
         self.faults = faults if faults else None
         self.last_cycle = -1
         self.first_cycle: int | None = None  # the session's first process-data cycle
+        self.first_plant_cycle = 0  # the plant's cycle when the session's first process data came
         self.last_reply: bytes | None = None
         self.last_fresh_s: float | None = None  # None: watchdog not armed
         self.errors = 0
@@ -200,12 +201,19 @@ class EmulatorService:
                 f"more than {MAX_CYCLE_JUMP}; refused (a new master sends hello first)"
             )
         if self.first_cycle is None:
-            self.first_cycle = cycle
+            self.first_cycle, self.first_plant_cycle = cycle, self.emulator.cycle
             if self.faults is not None:
                 self.faults.begin()
         lost_op: list = []
         if self.faults is not None:
-            if self.faults.on_cycle(cycle - self.first_cycle):  # an injected stall was served
+            # The schedule's "at=1s" is time into the session: in lockstep one master cycle is one
+            # plant cycle; in real time the plant's own clock, so a starved master that sends fewer
+            # frames than ticks does not postpone (or never reach) the fault.
+            if self.clock == "lockstep":
+                session_cycle = cycle - self.first_cycle
+            else:
+                session_cycle = self.emulator.cycle - self.first_plant_cycle
+            if self.faults.on_cycle(session_cycle):  # an injected stall was served
                 now_s = time.monotonic()
             lost, self._reply_delay_s = self.faults.frame_verdict()
             if lost:

@@ -551,3 +551,32 @@ def test_mailbox_queue_is_bounded_and_counts_what_it_drops(ecat_emulator):
     esc = chain.escs[0]
     assert len(esc._replies) == MAILBOX_QUEUE_MAX
     assert esc.mailbox_drops == 200 - 1 - MAILBOX_QUEUE_MAX  # one reply sits in SM1
+
+
+def test_in_real_time_a_fault_comes_at_its_time_however_few_frames_the_master_sends():
+    """CI once saw a starved real-time master send 851 frames in 3.7 s: a fault "at=1s" counted in
+    frames never came and the run ended 0. In real time the schedule runs on the plant's clock."""
+    from drive_emulator.ethercat.testing import make_emulator
+    from drive_emulator.faults import FaultSchedule, parse_faults
+    from drive_emulator.zmq_server import EmulatorService
+    from transport import messages
+
+    def pdo_request(cycle: int) -> bytes:
+        return messages.pack({"type": "pdo", "cycle": cycle, "rx": pdo.rx_image(N).tobytes()})
+
+    for clock, fault_seen in (("realtime", True), ("lockstep", False)):
+        emulator = make_emulator()
+        try:
+            faults = parse_faults(["drive_fault:joint=2,code=0x7305,at=20c"], N, 0.001)
+            service = EmulatorService(emulator, clock=clock, faults=FaultSchedule(faults, emulator))
+            service.handle(messages.pack({"type": "hello"}), 0.0)
+            service.handle(pdo_request(1), 0.0)
+            for _ in range(30):  # 30 plant ticks while the master sends nothing (real time's own clock)
+                emulator.step()
+            service.handle(pdo_request(2), 0.0)
+            emulator.step()
+            reply = messages.unpack(service.handle(pdo_request(3), 0.0))
+            tx = pdo.parse_image(reply["tx"], pdo.TXPDO, N)
+            assert (tx["error_code"][1] == 0x7305) == fault_seen, (clock, tx["error_code"])
+        finally:
+            emulator.close()

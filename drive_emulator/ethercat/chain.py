@@ -146,6 +146,7 @@ class EscChain:
         self._next_watchdog_check = 0.0
         self.faults = faults if faults else None
         self.session_cycle: int | None = None  # None: no session (no slave has reached OP)
+        self._first_plant_cycle = 0  # the plant's cycle when the session began (real time)
         self.reply_delay_s = 0.0  # set by handle_frame: an injected reply delay
         self._error_codes = np.zeros(self.n, dtype=np.int64)
         if self.faults is not None:
@@ -344,9 +345,13 @@ class EscChain:
         assert faults is not None  # poll() calls this only with a fault schedule
         if any(d.cmd in fr.LOGICAL for d in datagrams):
             if self.session_cycle is None and any(esc.state == OP for esc in self.escs):
-                self.session_cycle = 0
+                self.session_cycle, self._first_plant_cycle = 0, self.emulator.cycle
                 faults.begin()
             if self.session_cycle is not None:
+                # Lockstep: one frame is one plant cycle. Real time: the plant's own clock, so a
+                # master that sends fewer frames than ticks does not postpone a fault's "at=".
+                if self.clock == "realtime":
+                    self.session_cycle = self.emulator.cycle - self._first_plant_cycle
                 faults.on_cycle(self.session_cycle)
                 self.session_cycle += 1
         if self.session_cycle is None:
