@@ -36,7 +36,7 @@ import zmq
 from drive_emulator.emulator import DriveEmulator
 from drive_emulator.faults import FaultSchedule
 from hilbase.errors import ConfigError
-from transport import messages, pdo
+from transport import al, messages, pdo
 from transport.errors import SdoAbort
 from transport.messages import MessageError
 
@@ -45,7 +45,6 @@ CLOCKS = ("lockstep", "realtime")
 MAX_CYCLE_JUMP = 60_000  # one minute of 1 kHz cycles: a larger step forward is a stray message
 OWN_STALL_S = 0.02  # a loop iteration longer than this: the server was not listening (not the master's fault)
 LOOPBACK_HOSTS = ("localhost", "[::1]", "::1")
-AL_SAFEOP_ERROR = 0x14  # AL status of a slave that left OP with an error (SAFE-OP + error bit)
 
 
 def check_endpoint(endpoint: str, allow_remote: bool = False) -> None:
@@ -234,7 +233,7 @@ class EmulatorService:
         if lost_op:
             slaves = sorted({f.drive for f in lost_op})
             reply["wkc"] = 3 * self.n - 2 * len(slaves)  # a slave in SAFE-OP only reads (+1, not +3)
-            reply["al"] = [[f.drive, AL_SAFEOP_ERROR, f.code] for f in lost_op]
+            reply["al"] = [[f.drive, al.SAFE_OP_ERROR, f.code] for f in lost_op]
         self.last_reply = messages.pack(reply)
         return self.last_reply
 

@@ -53,7 +53,7 @@ from hil.cyclelog import CycleLogWriter, read_cycle_log
 from hil.cyclic import track
 from hil.runner import CyclicBringUp, DriveSession, load_model, scenario_law
 from hil.stats import timing_summary
-from transport import pdo
+from transport import al, pdo
 
 CYCLICTEST = "cyclictest"
 HIST_MAX_US = 20_000
@@ -90,6 +90,9 @@ class InProcessLink:
         self.n_drives = emulator.n_drives
         self.drive_names = list(emulator.drive_names)
         self.is_open = False
+        # no bus and no faults in between: every drive is always in OP (transport/link.py)
+        self.al_state = np.full(self.n_drives, al.OP, dtype=np.uint8)
+        self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
 
     def open(self) -> None:
         self.is_open = True

@@ -187,8 +187,16 @@ def test_stopping_the_master_trips_the_sm_watchdog():
                 (pysoem.SAFEOP_STATE | pysoem.STATE_ERROR, 0x001B)
             ] * N
             assert pysoem.al_status_code_to_string(0x001B) in link.describe_states()
+            assert list(link.al_state) == [pysoem.OP_STATE] * N  # what the last full frame said
+            reads = link.al_state_reads
             with pytest.raises(LinkError, match=r"working counter 6, expected 18"):
                 link.exchange(rx)
+            # the short working counter: the AL states read once, the frame still missed
+            assert list(link.al_state) == [0x14] * N and list(link.al_status_code) == [0x001B] * N
+            for _ in range(3):  # the same burst: no more reads
+                with pytest.raises(LinkError, match=r"working counter 6"):
+                    link.exchange(rx)
+            assert link.al_state_reads == reads + 1
             # the drives faulted on the loss of communication
             tx = np.frombuffer(b"".join(s.input for s in link.master.slaves), dtype=pdo.TXPDO)
             assert all(int(e) == 0x8130 for e in tx["error_code"])

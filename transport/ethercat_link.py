@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from transport import cia402, pdo
+from transport import al, cia402, pdo
+from transport.al import al_state_name, al_status_text
 from transport.bus import BusDescription, Layout, SlaveSpec, layout
 from transport.errors import FrameMissed, LinkError, SdoAbort, error_text
 from transport.scaling import DriveScaling
@@ -74,28 +75,6 @@ KNOWN_TYPES: dict[tuple[int, int | None], str] = {
 for _name, _kind, _index, _sub in pdo.RXPDO_ENTRIES + pdo.TXPDO_ENTRIES:
     KNOWN_TYPES[(_index, _sub)] = _kind
 
-# AL status codes (ETG.1000.6 Table 11; the texts as SOEM ethercatprint.c ec_ALstatuscode_list), the
-# ones a drive on a DC bus reports; any other code takes pysoem's text.
-AL_STATUS_TEXT = {
-    0x0000: "No error",
-    0x0001: "Unspecified error",
-    0x0011: "Invalid requested state change",
-    0x0012: "Unknown requested state",
-    0x0016: "Invalid mailbox configuration",
-    0x0017: "Invalid sync manager configuration",
-    0x0018: "No valid inputs available",
-    0x0019: "No valid outputs",
-    0x001A: "Synchronization error",
-    0x001B: "Sync manager watchdog",
-    0x001D: "Invalid output configuration",
-    0x001E: "Invalid input configuration",
-    0x002C: "Fatal sync error",
-    0x002D: "No sync error",
-    0x0030: "Invalid DC SYNC configuration",
-    0x0032: "PLL error",
-    0x0034: "DC sync IO error",
-    0x0035: "Invalid DC SYNC cycle time",
-}
 # The DC drive's sync error counters (ETG.1020 0x1C32 SM output parameter): subindex, name, bytes.
 SYNC_ERROR_ENTRIES = (
     (0x0B, "SM event missed", 2),
@@ -128,12 +107,6 @@ def _patient_soem(pysoem) -> None:
     for name, value in SOEM_MIN_TIMEOUTS_US.items():
         if getattr(timeouts, name) < value:
             setattr(timeouts, name, value)
-
-
-def al_status_text(code: int) -> str:
-    if code in AL_STATUS_TEXT:
-        return AL_STATUS_TEXT[code]
-    return str(_pysoem().al_status_code_to_string(code))
 
 
 def _pysoem():
@@ -209,6 +182,13 @@ class EthercatLink:
         self.expected_wkc = 0
         self.cycles = 0
         self.wkc_errors = 0
+        self.al_state_reads = 0  # AL state reads after a short working counter (one per burst)
+        # Per drive, what the last frame says of the AL status (0x0130, 0 = not known) and AL status
+        # code (0x0134): transport/link.py
+        self.al_state = np.zeros(expected_drives, dtype=np.uint8)
+        self.al_status_code = np.zeros(expected_drives, dtype=np.uint16)
+        self._missing = False  # in a burst of cycles without a full working counter
+        self._burst_read = False  # and its AL states have been read
         self._hook_errors: list[BaseException] = []
         # (start time, cycle) of the SYNC0 events in DC system time, ns; None without SYNC0
         self.dc_sync0: tuple[int, int] | None = None
@@ -497,7 +477,7 @@ class EthercatLink:
                 slave.add_emergency_callback(self.late_emergencies.append)
                 self._emergency_sink.add(spec.position)
             if slave.state & 0x0F not in (2, 4, 8):  # no mailbox without PRE-OP, SAFE-OP or OP
-                item["error"] = f"not read (AL state {_state_name(slave.state)})"
+                item["error"] = f"not read (AL state {al_state_name(slave.state)})"
                 found.append(item)
                 continue
             for sub, name, size in SYNC_ERROR_ENTRIES:
@@ -528,6 +508,9 @@ class EthercatLink:
         master.write_state()
         self._wait_state(pysoem.OP_STATE, self.state_timeout_s, exchange=True)
         self.cycles = 0
+        self.al_state[:] = al.OP  # every slave reported OP
+        self.al_status_code[:] = 0
+        self._missing = self._burst_read = False
 
     def _wait_state(self, state: int, timeout_s: float, exchange: bool) -> None:
         master = self._open_master()
@@ -544,7 +527,7 @@ class EthercatLink:
                 time.sleep(0.001)
         master.read_state()
         raise LinkError(
-            f"{self.ifname}: {_state_name(state)} not reached within {timeout_s:.1f} s: "
+            f"{self.ifname}: {al_state_name(state)} not reached within {timeout_s:.1f} s: "
             + self.describe_states()
         )
 
@@ -600,7 +583,7 @@ class EthercatLink:
                 if i in names
                 else f"slave {i} ({s.name})"
             )
-            text = f"{who}: {_state_name(s.state)}"
+            text = f"{who}: {al_state_name(s.state)}"
             if code:
                 text += f", AL status code 0x{code:04X} ({al_status_text(code)})"
             parts.append(text)
@@ -758,12 +741,23 @@ class EthercatLink:
         """The frame back, with a working-counter check; the drives' inputs.
 
         A missing frame or a short working counter raises FrameMissed (the link stays usable: the
-        next send() goes out as usual); the loop's lost-frame policy decides how many to tolerate."""
+        next send() goes out as usual); the loop's lost-frame policy decides how many to tolerate.
+        ``al_state`` / ``al_status_code`` follow (transport/link.py): OP on a full working counter,
+        read from the slaves at the first short one of a burst of misses."""
         wkc = self._open_master().receive_processdata(self.receive_timeout_us, release_gil=self.release_gil)
         self.cycles += 1
         if wkc != self.expected_wkc:
             self.wkc_errors += 1
-            # No state read here: it would cost the cycle another frame; describe_states() on demand.
+            self._missing = True
+            # A frame with a short working counter: which drives left OP, and why? The AL states are
+            # read once per burst of misses, at its first short counter, as SOEM's simple_test
+            # ecatcheck does (ecx_readstate: a BRD of 0x0130 and, with a slave in error, FPRDs of
+            # each slave's status and code). Those are frames the cycle does not otherwise spend,
+            # so never with a full counter and not again until one has come back. No frame at all
+            # (wkc < 0): the last known states stand; a read would wait for its timeout too.
+            if wkc >= 0 and not self._burst_read:
+                self._burst_read = True
+                self._read_al_states()
             what = "no frame came back" if wkc < 0 else "drives did not all exchange process data"
             raise FrameMissed(
                 f"{self.ifname}: cycle {self.cycles}: working counter {wkc}, expected "
@@ -771,9 +765,31 @@ class EthercatLink:
                 working_counter=wkc,
                 expected=self.expected_wkc,
             )
+        if self._missing:
+            # A full working counter: every drive exchanged process data, so every one is in OP (an
+            # LRW counts +3 per slave in OP; a SAFE-OP slave does not take outputs).
+            self._missing = self._burst_read = False
+            self.al_state[:] = al.OP
+            self.al_status_code[:] = 0
         if self.estop_inputs:
             self._check_estop()
         return self._read_inputs()
+
+    def _read_al_states(self) -> None:
+        """Each drive's AL status and AL status code into al_state / al_status_code (0 where the
+        read failed: not known)."""
+        master = self._open_master()
+        self.al_state_reads += 1
+        try:
+            master.read_state()
+            slaves = master.slaves
+            for d, position in enumerate(self.drive_positions):
+                self.al_state[d] = slaves[position].state & 0xFF
+                self.al_status_code[d] = slaves[position].al_status & 0xFFFF
+        except Exception as error:  # noqa: BLE001 - the bus may be going: the miss is what counts
+            log.warning("%s: reading the AL states failed: %s", self.ifname, error)
+            self.al_state[:] = al.UNKNOWN
+            self.al_status_code[:] = 0
 
     # -- shutdown -------------------------------------------------------------------------------
     def close(self) -> None:
@@ -827,12 +843,6 @@ def format_sync_errors(items: list[dict], every: bool = False) -> str:
     if not parts and every:
         return "all 0" if items else "no DC drive"
     return "; ".join(parts)
-
-
-def _state_name(state: int) -> str:
-    names = {1: "INIT", 2: "PRE-OP", 3: "BOOT", 4: "SAFE-OP", 8: "OP"}
-    base = names.get(state & 0x0F, f"state 0x{state & 0x0F:X}")
-    return base + (" + ERROR" if state & 0x10 else "")
 
 
 # -- commissioning ------------------------------------------------------------------------------------
@@ -895,7 +905,7 @@ def _scan_slave(pysoem, position: int, s) -> dict:
         "product_id": s.id,
         "revision": s.rev,
         "name": s.name,
-        "state": _state_name(s.state),
+        "state": al_state_name(s.state),
         "al_status_code": s.al_status,
         "al_status_text": al_status_text(s.al_status) if s.al_status else "",
         "mailbox": [

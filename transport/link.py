@@ -19,6 +19,13 @@ class Link(Protocol):
         """Opened and not yet closed (close() is safe to call again either way)."""
 
     answer_timeout_s: float  # how long receive()/exchange() wait for a cycle's answer (settable)
+    # Per drive, updated in place by every receive()/exchange() (answered or not), without a frame
+    # of its own in the cycle: the EtherCAT AL status (register 0x0130: 1 INIT, 2 PRE-OP, 4 SAFE-OP,
+    # 8 OP, | 0x10 error; 0 = not known, transport/al.py) and AL status code (0x0134). An answer
+    # with a full working counter means every drive is in OP (8, code 0); a short one names the
+    # drives out of OP; no answer leaves the last known values.
+    al_state: np.ndarray  # uint8, n_drives
+    al_status_code: np.ndarray  # uint16, n_drives
 
     def open(self) -> None:
         """Connect and bring the bus to cyclic operation (EtherCAT: up to OP)."""

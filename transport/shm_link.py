@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from transport import messages, pdo
+from transport import al, messages, pdo
 from transport.errors import FrameMissed, LinkError, LinkLost, SdoAbort
 
 MAGIC = 0x534C4948  # "HILS" little-endian
@@ -214,6 +214,9 @@ class ShmLink:
         self.stale_replies = 0
         self._rx_slot: np.ndarray | None = None
         self._tx_slot: np.ndarray | None = None
+        # per drive, AL status and AL status code (transport/link.py): 0 until the first answer
+        self.al_state = np.zeros(0, dtype=np.uint8)
+        self.al_status_code = np.zeros(0, dtype=np.uint16)
 
     @property
     def is_open(self) -> bool:
@@ -279,6 +282,8 @@ class ShmLink:
             base = segment.mapping
             self._rx_slot = np.frombuffer(base, pdo.RXPDO, self.n_drives, REQ_OFFSET)
             self._tx_slot = np.frombuffer(base, pdo.TXPDO, self.n_drives, REP_OFFSET)
+            self.al_state = np.zeros(self.n_drives, dtype=np.uint8)
+            self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
         except BaseException:
             if self.segment is segment:
                 self.close()
@@ -427,6 +432,11 @@ class ShmLink:
             except messages.MessageError as bad:
                 error = {"error": str(bad)}
             raise LinkError(f"{self.endpoint}: emulator refused process data: {error.get('error')}")
+        # An answer: every drive exchanged process data, so every one is in OP. The shared-memory
+        # server injects no faults (drive_emulator/shm_server.py), so its answers have no short
+        # working counter to report; no answer (FrameMissed above) keeps the last known states.
+        if self.al_state[0] != al.OP:
+            self.al_state[:] = al.OP
         return self._tx_slot.copy()
 
     @property

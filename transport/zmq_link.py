@@ -11,7 +11,7 @@ import time
 import numpy as np
 import zmq
 
-from transport import messages, pdo
+from transport import al, messages, pdo
 from transport.errors import FrameMissed, LinkError, LinkLost, SdoAbort
 
 PEER_CHECK_MS = 20  # while waiting, how often a dead peer process is looked for
@@ -49,6 +49,9 @@ class ZmqLink:
         self.drive_names: list[str] = []
         self.info: dict = {}
         self.stale_replies = 0
+        # per drive, AL status and AL status code as the last reply says (transport/link.py)
+        self.al_state = np.zeros(0, dtype=np.uint8)
+        self.al_status_code = np.zeros(0, dtype=np.uint16)
 
     @property
     def is_open(self) -> bool:
@@ -76,6 +79,8 @@ class ZmqLink:
         self.n_drives = int(self.info["n_drives"])
         self.drive_names = list(self.info["drive_names"])
         self.cycle = 0
+        self.al_state = np.zeros(self.n_drives, dtype=np.uint8)  # not known before process data
+        self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
 
     def _request(self, message: dict, matches) -> dict:
         self._send(message)
@@ -159,16 +164,25 @@ class ZmqLink:
             lambda r: r.get("type") == "pdo" and r.get("cycle") == cycle,
             time.monotonic_ns() + self.pdo_timeout_ns,
         )
-        wkc, expected = reply.get("wkc"), 3 * self.n_drives  # as an LRW: +3 per drive in OP
+        # No reply (FrameMissed above): the master does not know, the last known states stand.
+        # A full working counter: every drive exchanged process data, so every one is in OP (an
+        # LRW counts +3 per slave in OP; a SAFE-OP slave does not take outputs). A short one comes
+        # with "al": [slave, AL status, AL status code] of each slave out of OP.
+        wkc, expected = reply.get("wkc"), 3 * self.n_drives
+        self.al_state[:] = al.OP
+        self.al_status_code[:] = 0
         if isinstance(wkc, int) and wkc != expected:
-            states = "; ".join(
-                f"drive {d}: AL state 0x{state:02X}, AL status code 0x{code:04X}"
-                for d, state, code in (reply.get("al") or [])
-                if isinstance(d, int) and isinstance(state, int) and isinstance(code, int)
-            )
+            states = []
+            for entry in reply.get("al") or []:
+                if not (isinstance(entry, list) and len(entry) == 3 and all(type(v) is int for v in entry)):
+                    continue
+                d, state, code = entry
+                if 0 <= d < self.n_drives and 0 <= state <= 0xFF and 0 <= code <= 0xFFFF:
+                    self.al_state[d], self.al_status_code[d] = state, code
+                    states.append(f"drive {d}: AL state 0x{state:02X}, AL status code 0x{code:04X}")
             raise FrameMissed(
                 f"{self.endpoint}: cycle {cycle}: working counter {wkc}, expected {expected}"
-                + (f" ({states})" if states else ""),
+                + (f" ({'; '.join(states)})" if states else ""),
                 working_counter=wkc,
                 expected=expected,
             )
