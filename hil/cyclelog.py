@@ -24,7 +24,7 @@ the GIL; ``python -m hil.bench_log`` measures both (figures in the README, "The 
 
 File format (``.cyclelog``, msgpack stream, append-only)
 --------------------------------------------------------
-1. header map ``{"format": "hil-cyclelog", "version": 1, "dtype": [[name, "<f8"(, shape)], ...],
+1. header map ``{"format": "hil-cyclelog", "version": 2, "dtype": [[name, "<f8"(, shape)], ...],
    "n_joints": n, "metadata": {...}}`` (``dtype`` = ``np.dtype.descr`` as lists);
 2. zero or more chunks, each a msgpack ``bin`` (the writer always emits bin32) holding raw
    little-endian records back to back (length a multiple of ``itemsize``), one per flush;
@@ -50,8 +50,12 @@ Loss on SIGKILL (no fsync; data handed to the OS survives a process kill, not a 
   flags the log (``truncated=True``); only the record cut in two is lost.
 
 Reading: :func:`read_cycle_log` raises only :class:`CycleLogError` (missing file, not a regular
-file, not this format, a header that is not this version's layout); a corrupt or torn tail after a
-good header keeps every record before it and sets ``truncated``.
+file, not this format, a header that is not the layout of its version); a corrupt or torn tail after
+a good header keeps every record before it and sets ``truncated``. Version 1 logs (written before the
+per-joint ``al_state`` and ``al_status_code`` fields, 507 B a record for 6 joints) are read too: a
+version-1 header with the version-1 layout, its records converted to this version's dtype with
+``al_state`` = ``al_status_code`` = 0 (not recorded); ``header`` stays the file's. Record size:
+525 B for 6 joints (:func:`record_dtype`).
 
 Ordering note: the producer stores the slot, then the write index; the consumer loads the
 index, then the slots. x86-64 (TSO) keeps these in order; on weakly ordered CPUs (ARM) this
@@ -81,7 +85,7 @@ import numpy as np
 from hilbase.errors import HilError
 
 FORMAT = "hil-cyclelog"
-VERSION = 1
+VERSION = 2  # 2: per-joint al_state, al_status_code; version 1 logs are read (see Reading)
 DEFAULT_CAPACITY = 4096  # slots: 4.1 s at 1 kHz (2 MB for 6 joints)
 
 _F8_JOINT = ("q", "qd", "q_d", "qd_d", "qdd_d", "tau_cmd", "d_hat")
@@ -97,14 +101,19 @@ _PDO_JOINT = (
 _TIMING = ("lateness_ns", "read_ns", "compute_ns", "write_ns", "cycle_ns")
 
 
-def record_dtype(n_joints: int) -> np.dtype:
-    """Packed little-endian structured dtype of one cycle record (507 B for 6 joints)."""
+def record_dtype(n_joints: int, version: int = VERSION) -> np.dtype:
+    """Packed little-endian structured dtype of one cycle record (525 B for 6 joints; format
+    version 1, without the AL fields, 507 B)."""
     if n_joints < 1:
         raise ValueError("n_joints must be >= 1")
     n = int(n_joints)
     fields: list[tuple] = [("t_s", "<f8"), ("cycle", "<i8")]
     fields += [(k, "<f8", (n,)) for k in _F8_JOINT]
     fields += [(k, t, (n,)) for k, t in _PDO_JOINT]
+    if version >= 2:
+        # each drive's EtherCAT AL status (0x0130; 0 = not known) and AL status code (0x0134) as the
+        # link knew them after this cycle's receive (transport/link.py)
+        fields += [("al_state", "u1", (n,)), ("al_status_code", "<u2", (n,))]
     fields += [(k, "<i8") for k in _TIMING]
     # frames_missed: consecutive cycles without an answer (the inputs were held), 0 = answered
     fields += [("overrun", "u1"), ("skipped", "<i4"), ("frames_missed", "<u2")]
@@ -278,7 +287,7 @@ class ShmRing:
                 self.dropped += 1
                 self._ctl[_DROP] = self.dropped
                 return False
-        self._slots[w % cap] = rec  # ~0.1 µs for 505 B (numpy same-dtype copy)
+        self._slots[w % cap] = rec  # ~0.1 µs for 525 B (numpy same-dtype copy)
         w += 1
         self._w = w
         self._ctl[_W] = w  # publish after the copy
@@ -692,21 +701,25 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
-@functools.lru_cache(maxsize=MAX_JOINTS)
-def _layout(n_joints: int) -> tuple[np.dtype, list[list]]:
-    """record_dtype(n) and its header form, computed once per joint count (callers do not mutate)."""
-    dt = record_dtype(n_joints)
+READ_VERSIONS = (1, VERSION)
+
+
+@functools.lru_cache(maxsize=2 * MAX_JOINTS)
+def _layout(n_joints: int, version: int = VERSION) -> tuple[np.dtype, list[list]]:
+    """record_dtype(n, version) and its header form, computed once (callers do not mutate)."""
+    dt = record_dtype(n_joints, version)
     return dt, _descr_to_lists(dt)
 
 
 def _check_header(path: Any, header: Any) -> np.dtype:
-    """The record dtype a header declares, which must be this version's layout."""
+    """The record dtype a header declares, which must be its version's layout."""
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise CycleLogError(f"{path}: not a {FORMAT} file (bad or torn header)")
     version = header.get("version")
-    if version != VERSION:
+    if not (type(version) is int and version in READ_VERSIONS):
         raise CycleLogError(
-            f"{path}: header version = {show_value(version)}; this hil reads version {VERSION}"
+            f"{path}: header version = {show_value(version)}; this hil reads versions "
+            + " and ".join(map(str, READ_VERSIONS))
         )
     n = header.get("n_joints")
     if not (isinstance(n, int) and not isinstance(n, bool) and 1 <= n <= MAX_JOINTS):
@@ -715,12 +728,21 @@ def _check_header(path: Any, header: Any) -> np.dtype:
         )
     if not isinstance(header.get("metadata", {}), dict):
         raise CycleLogError(f"{path}: header metadata is a {type(header['metadata']).__name__}, not a map")
-    expected, descr = _layout(n)
+    expected, descr = _layout(n, version)
     if header.get("dtype") != descr:
         raise CycleLogError(
-            f"{path}: header dtype is not the record layout of format version {VERSION} for {n} joints"
+            f"{path}: header dtype is not the record layout of format version {version} for {n} joints"
         )
     return expected
+
+
+def _upgrade(records: np.ndarray, n_joints: int) -> np.ndarray:
+    """Version-1 records in this version's dtype: every field copied, al_state and al_status_code 0
+    (version 1 did not record them: "not known")."""
+    out = np.zeros(len(records), dtype=record_dtype(n_joints))
+    for name in field_names(records.dtype):
+        out[name] = records[name]
+    return out
 
 
 def _valid_footer(obj: Any) -> bool:
@@ -804,6 +826,8 @@ def _parse(path: Any, mm: mmap.mmap) -> CycleLog:
     else:
         records = np.concatenate(parts) if parts else np.zeros(0, dtype=dt)  # copies out of the mmap
     del parts  # release the mmap's exports before it is closed
+    if header["version"] != VERSION:
+        records = _upgrade(records, int(header["n_joints"]))
     return CycleLog(header, records, truncated, footer, n_chunks, path)
 
 

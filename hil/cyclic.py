@@ -448,7 +448,7 @@ class _Loop:
         nm_per_permille = np.array(scaling.nm_per_permille, dtype=np.float64)
         quantise = TorqueQuantiser(scaling)
         divide, multiply, now, sample = np.divide, np.multiply, time.monotonic_ns, self.reference.sample
-        record = _Record(self.writer)
+        record = _Record(self.writer, link)
         monitor = CycleMonitor(stats, self.console, period_s, steps)
         self.monitor = monitor
         report_every = max(1, steps // 50)
@@ -562,11 +562,16 @@ class _Loop:
 
 
 class _Record:
-    """Cached views of the log record's fields (no dict lookups in the loop)."""
+    """Cached views of the log record's fields (no dict lookups in the loop), and the link's AL
+    state arrays they copy (a link without them: 0, not known)."""
 
-    def __init__(self, writer: CycleLogWriter) -> None:
+    def __init__(self, writer: CycleLogWriter, link) -> None:
         f = writer.fields
         self.push = writer.push
+        self.al, self.al_code = f["al_state"], f["al_status_code"]
+        n = len(self.al)
+        self.link_al = getattr(link, "al_state", np.zeros(n, dtype=np.uint8))
+        self.link_al_code = getattr(link, "al_status_code", np.zeros(n, dtype=np.uint16))
         (
             self.t,
             self.cycle,
@@ -627,6 +632,8 @@ class _Record:
         self.vel[...] = tx["velocity"]
         self.tq[...] = tx["torque_actual"]
         self.err[...] = tx["error_code"]
+        self.al[...] = self.link_al  # as the last receive left them (answered or missed)
+        self.al_code[...] = self.link_al_code
 
     def timing(self, read_ns, compute_ns, write_ns, late_ns, skipped, missed) -> None:
         self.read[...] = read_ns
@@ -735,7 +742,7 @@ def _held_cycle_logger(loop: _Loop):
     reset, re-enable): each logged like the others, on the next grid tick, the reference held
     where the loop stopped, the torque the drives were sent."""
     session = loop.session
-    record = _Record(loop.writer)
+    record = _Record(loop.writer, session.link)
     counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
     nm_per_permille = np.array(session.scaling.nm_per_permille, dtype=np.float64)
     zero = np.zeros(len(session.rx))

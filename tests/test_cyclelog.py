@@ -37,13 +37,58 @@ def random_records(n: int, n_joints: int = N_J, seed: int = 0) -> np.ndarray:
     return recs
 
 
+def v1_dtype(n_joints: int) -> np.dtype:
+    """The record of format version 1, as hil wrote it before the AL fields (507 B for 6 joints)."""
+    j = (n_joints,)
+    f8 = [(k, "<f8", j) for k in ("q", "qd", "q_d", "qd_d", "qdd_d", "tau_cmd", "d_hat")]
+    pdo = [("controlword", "<u2", j), ("target_torque", "<i2", j), ("statusword", "<u2", j)]
+    pdo += [("position_counts", "<i4", j), ("velocity_counts", "<i4", j), ("torque_actual", "<i2", j)]
+    pdo += [("error_code", "<u2", j)]
+    timing = [(k, "<i8") for k in ("lateness_ns", "read_ns", "compute_ns", "write_ns", "cycle_ns")]
+    tail = [("overrun", "u1"), ("skipped", "<i4"), ("frames_missed", "<u2")]
+    return np.dtype([("t_s", "<f8"), ("cycle", "<i8"), *f8, *pdo, *timing, *tail])
+
+
+def descr_lists(dt: np.dtype) -> list[list]:
+    """A dtype as a header's "dtype" holds it: [name, type(, shape)] per field."""
+    return [[d[0], d[1], list(d[2])] if len(d) > 2 else [d[0], d[1]] for d in dt.descr]
+
+
+def write_v1_log(path: Path, records: np.ndarray, metadata: dict) -> None:
+    """A version-1 log as the version-1 writer wrote it: header, one chunk, footer."""
+    n = int(records.dtype["q"].shape[0])
+    header = {"format": "hil-cyclelog", "version": 1, "dtype": descr_lists(records.dtype), "n_joints": n}
+    footer = {"end": True, "records": len(records), "dropped": 0, "max_chunk_records": len(records)}
+    path.write_bytes(
+        msgpack.packb({**header, "metadata": metadata}, use_bin_type=True)
+        + encode_chunk(records)
+        + msgpack.packb({**footer, "reason": "close"})
+    )
+
+
+def test_a_version_1_log_is_read_with_the_al_fields_not_known(tmp_path: Path) -> None:
+    assert v1_dtype(6).itemsize == 507
+    raw = np.random.default_rng(1).integers(0, 256, size=40 * v1_dtype(3).itemsize, dtype=np.uint8)
+    old = raw.view(v1_dtype(3)).copy()
+    path = tmp_path / "v1.cyclelog"
+    write_v1_log(path, old, {"scenario": "old"})
+    log = read_cycle_log(path)
+    assert log.records.dtype == record_dtype(3) and len(log) == 40
+    assert log.complete and not log.truncated and log.header["version"] == 1
+    assert log.metadata == {"scenario": "old"}
+    for name in old.dtype.names:
+        assert log[name].tobytes() == old[name].tobytes(), name
+    assert not log["al_state"].any() and not log["al_status_code"].any()  # not recorded: 0
+
+
 def shm_names() -> set[str]:
     return {n for n in os.listdir("/dev/shm") if n.startswith("psm_")}
 
 
 def test_record_dtype_layout() -> None:
     dt = record_dtype(6)
-    assert dt.itemsize == 507 and not dt.isalignedstruct  # 505 + frames_missed (u2)
+    assert dt.itemsize == 525 and not dt.isalignedstruct  # 507 of version 1 + 6 × (u1 + u2) AL fields
+    assert dt["al_state"] == np.dtype(("u1", (6,))) and dt["al_status_code"] == np.dtype(("<u2", (6,)))
     assert dt.names[:2] == ("t_s", "cycle") and dt.names[-3:] == ("overrun", "skipped", "frames_missed")
     assert dt["q"] == np.dtype(("<f8", (6,))) and dt["d_hat"].shape == (6,)
     assert dt["target_torque"].base == np.dtype("<i2")
@@ -211,7 +256,9 @@ HOSTILE_HEADERS = {  # name → file bytes whose header is unusable
     "nil": msgpack.packb(None),
     "a list": msgpack.packb([1, 2, 3]),
     "other format": msgpack.packb({"format": "other"}),
-    "version 2": msgpack.packb(_header(version=2)),
+    "version 3": msgpack.packb(_header(version=3)),
+    "version 1 with the version 2 layout": msgpack.packb(_header(version=1)),
+    "version 2 with the version 1 layout": msgpack.packb(_header(dtype=descr_lists(v1_dtype(2)))),
     "version as text": msgpack.packb(_header(version="1")),
     "no n_joints": msgpack.packb(_header(n_joints=_DROP)),
     "n_joints as text": msgpack.packb(_header(n_joints="2")),
