@@ -112,8 +112,18 @@ def build_layout():
             ]
         ),
     )
+    al_states = fl.StateTransitionsPanel(
+        title="drive EtherCAT AL states",
+        config=fl.StateTransitionsConfig(
+            paths=[
+                fl.StateTransitionsSeries(
+                    value="/hil/drives.al_state", label="drive", array_expansion="byIndex"
+                )
+            ]
+        ),
+    )
     drives = fl.RawMessagesPanel(
-        title="drives: statusword, error code",
+        title="drives: statusword, error code, AL status",
         config=fl.RawMessagesConfig(topic_path="/hil/drives"),
     )
     log = fl.LogPanel(title="faults and state changes", config=fl.LogConfig(topic_to_render="/hil/log"))
@@ -141,7 +151,9 @@ def build_layout():
                             title="timing",
                             content=split("column", (1, timing), (1, histogram), (1, overruns)),
                         ),
-                        fl.TabItem(title="drives", content=split("column", (1, states), (1, drives))),
+                        fl.TabItem(
+                            title="drives", content=split("column", (1, states), (1, al_states), (1, drives))
+                        ),
                     ]
                 ),
             ),

@@ -19,12 +19,14 @@ topic                       schema                      content
                                                         max, overruns and skipped ticks over the
                                                         decimation window; running p99 and totals
 ``/hil/drives``             ``hil.Drives``              CiA-402 state, statusword, controlword,
-                                                        error code (0x603F) per drive
+                                                        error code (0x603F), EtherCAT AL state
+                                                        (0x0130) and AL status code (0x0134) per drive
 ``/hil/timing_histogram``   ``hil.TimingHistogram``     lateness and cycle-time counts since the
                                                         start, 25 µs bins to 2 ms (every 100 ms of
                                                         run time: an aggregate needs no more)
-``/hil/log``                ``foxglove.Log``            state changes and faults (every cycle is
-                                                        checked, whatever the decimation)
+``/hil/log``                ``foxglove.Log``            state changes (CiA-402 and AL) and faults
+                                                        (every cycle is checked, whatever the
+                                                        decimation)
 ``/tf``                     ``foxglove.FrameTransforms``  parent → child link of every URDF joint,
                                                         pinocchio forward kinematics of measured q
 ``/hil/arm``                ``foxglove.SceneUpdate``    the arm as a stick figure, payload sphere
@@ -50,7 +52,8 @@ from typing import Any
 
 import numpy as np
 
-from transport import cia402
+from transport import al, cia402
+from transport.al import al_state_name, al_status_text
 
 DEFAULT_RATE_HZ = 100.0
 HISTOGRAM_BIN_NS = 25_000
@@ -174,6 +177,11 @@ def _json_schemas(record_fields: Sequence[str]) -> dict[str, tuple[str, bytes]]:
                     "controlword": _array(_INT, "0x6040"),
                     "error_code": _array(_INT, "0x603F"),
                     "enabled": _array({"type": "boolean"}, "Operation enabled"),
+                    "al_state": _array(
+                        {"type": "string"}, "EtherCAT AL state: INIT, PRE-OP, SAFE-OP, OP (+ ERROR); UNKNOWN"
+                    ),
+                    "al_state_code": _array(_INT, "AL status register 0x0130 (0: not known)"),
+                    "al_status_code": _array(_INT, "AL status code 0x0134"),
                 },
             ),
         ),
@@ -367,6 +375,9 @@ class Telemetry:
         self._histogram = np.zeros((2, HISTOGRAM_BINS + 1), dtype=np.int64)  # lateness, cycle; + beyond
         self._histogram_window = -1
         self._errors: list[int] | None = None
+        self._al: tuple[list[int], list[int]] | None = None  # the last AL states and codes per drive
+        # a log of format version 1 did not record the AL state: every drive's reads as not known
+        self._al_unknown = None if "al_state" in self.fields else [0] * self.n
 
     @classmethod
     def for_log(cls, header: dict, decimation: int = 1) -> Telemetry:
@@ -433,6 +444,9 @@ class Telemetry:
             self._histogram[0, min(late // HISTOGRAM_BIN_NS, HISTOGRAM_BINS)] += 1
             self._histogram[1, min(cyc // HISTOGRAM_BIN_NS, HISTOGRAM_BINS)] += 1
             out += self._events(cycle, log_ns, cols["statusword"][i], cols["error_code"][i])
+            al_states = cols["al_state"][i] if self._al_unknown is None else self._al_unknown
+            al_codes = cols["al_status_code"][i] if self._al_unknown is None else self._al_unknown
+            out += self._al_events(cycle, log_ns, al_states, al_codes)
             every = max(HISTOGRAM_EVERY_CYCLES, self.decimation)
             if self.loop and cycle // every != self._histogram_window:
                 self._histogram_window = cycle // every
@@ -498,6 +512,9 @@ class Telemetry:
                 "controlword": cols["controlword"][i],
                 "error_code": cols["error_code"][i],
                 "enabled": [_state_name(s) == "OPERATION_ENABLED" for s in statuswords],
+                "al_state": [al_state_name(a) for a in al_states],
+                "al_state_code": al_states,
+                "al_status_code": al_codes,
             }
             out.append(("/hil/drives", log_ns, enc(drives).encode()))
             if self.arm is not None:
@@ -547,6 +564,33 @@ class Telemetry:
                     )
                 )
         self._states, self._errors = states, list(errors)
+        return out
+
+    def _al_events(self, cycle: int, log_ns: int, states: list[int], codes: list[int]) -> list[Message]:
+        """Log messages for AL state changes and new non-zero AL status codes (checked every cycle;
+        error level when the error bit is set). At the start, only a drive neither in OP nor not
+        known is news (the CiA-402 message says how the drives start)."""
+        previous = self._al
+        if previous is not None and previous == (states, codes):
+            return []  # the common case, cheaply
+        out: list[Message] = []
+        for j in range(self.n):
+            state, code = states[j], codes[j]
+            if previous is None:
+                news = state not in (al.OP, al.UNKNOWN) or code != 0
+                what = al_state_name(state)
+            else:
+                was_state, was_code = previous[0][j], previous[1][j]
+                news = state != was_state or (code != was_code and code != 0)
+                what = al_state_name(state)
+                if state != was_state:
+                    what = f"{al_state_name(was_state)} -> {what}"
+            if news:
+                text = f"cycle {cycle}: {self.names[j]} AL {what} (0x{state:02X})"
+                if code:
+                    text += f", AL status code 0x{code:04X}: {al_status_text(code)}"
+                out.append(self._log(log_ns, 4 if state & al.ERROR else 2, text))
+        self._al = (list(states), list(codes))
         return out
 
     def _log(self, log_ns: int, level: int, text: str) -> Message:

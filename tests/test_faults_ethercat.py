@@ -88,6 +88,15 @@ def test_fault_matrix_over_ethercat(veth_pair, tmp_path, spec, exit_code, words)
     else:  # the log holds the last inputs that came back; the emulator said where the drives are
         assert records["frames_missed"].max() >= 1
         assert cia402.CONTROLWORD_FOR[cia402.Command.QUICK_STOP] in records["controlword"][:, 0]
+    if spec.startswith("op_loss"):  # the AL states read at the first short working counter
+        state, code = records["al_state"], records["al_status_code"]
+        left = np.flatnonzero(state[:, 3] != 8)
+        assert left.size, "drive 3 never left OP in the log"
+        first = int(left[0])
+        assert records["frames_missed"][first] >= 1 and np.all(state[:first] == 8)
+        assert np.all(state[first:, 3] == 0x14) and np.all(code[first:, 3] == 0x001A)
+        others = [0, 1, 2, 4, 5]
+        assert np.all(state[:, others] == 8) and np.all(code[:, others] == 0)
 
 
 def test_a_resettable_drive_fault_is_reset_and_the_run_resumes_over_ethercat(veth_pair, tmp_path):

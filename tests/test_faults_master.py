@@ -17,7 +17,7 @@ import pytest
 
 from controller.cia402_master import EnableSequence
 from hil.config import CycleOptions, load_scenario
-from hil.cyclelog import CycleLogWriter, read_cycle_log
+from hil.cyclelog import CycleLogWriter, read_cycle_log, record_dtype
 from hil.cyclic import BusLost, track
 from transport import cia402, pdo
 from transport.errors import DriveFault, FrameMissed
@@ -95,7 +95,7 @@ def cycles_logged(path: Path, at_least: int, timeout_s: float = 60.0) -> None:
     """Wait until the run is cycling (its log has grown past the header)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if path.exists() and path.stat().st_size > 4096 + at_least * 507:
+        if path.exists() and path.stat().st_size > 4096 + at_least * record_dtype(N).itemsize:
             return
         time.sleep(0.05)
     raise AssertionError("the run did not start cycling")
@@ -475,6 +475,34 @@ def test_fault_matrix(tmp_path, clock, spec, exit_code, bound_cycles):
         if clock == "lockstep":
             first = int(np.flatnonzero(missed)[0])
             assert int(records["cycle"][first]) - injected[0]["cycle"] <= 1
+
+
+@pytest.mark.slow
+def test_a_drive_out_of_op_is_in_the_cycle_log_with_its_al_state(tmp_path):
+    """op_loss over ZeroMQ in lockstep: from the cycle the short working counter came, the log has
+    that drive's AL state 0x14 (SAFE-OP + ERROR) and the injected AL status code, the others 8 (OP)
+    throughout; before it, every drive 8 with code 0."""
+    from hil.timeline import read_injected
+
+    config = short_config(tmp_path, extra="[transport]\ntimeout_s = 0.5\n")
+    log = tmp_path / "op.cyclelog"
+    spec = "op_loss:joint=4,code=0x0032,at=1s,for=50ms"
+    run = hil("run", config, "--clock", "lockstep", "--fault", spec, "--log", log)
+    code = run.wait(180)
+    stderr = run.stderr.read()
+    assert code == 4, stderr  # the drive stays out of OP: the bus is lost after the policy's misses
+    records = read_cycle_log(log)
+    state, al_code = records["al_state"], records["al_status_code"]
+    left = np.flatnonzero(state[:, 3] != 8)
+    assert left.size, "drive 3 never left OP in the log"
+    first = int(left[0])
+    injected = read_injected(f"{log}.faults.jsonl")
+    assert 0 <= int(records["cycle"][first]) - injected[0]["cycle"] <= 1
+    assert records["frames_missed"][first] >= 1  # a short working counter is a miss
+    assert np.all(state[:first] == 8) and np.all(al_code[:first] == 0)
+    assert np.all(state[first:, 3] == 0x14) and np.all(al_code[first:, 3] == 0x0032)
+    others = [0, 1, 2, 4, 5]
+    assert np.all(state[:, others] == 8) and np.all(al_code[:, others] == 0)
 
 
 # ---------------------------------------------------- bounded automatic fault reset, mid-run

@@ -70,6 +70,12 @@ def test_mcap_has_every_cycle_field_by_field(run_with_mcap):
             (message.log_time, json.loads(message.data))
             for _, _, message in reader.iter_messages(topics=["/hil/cycle"], log_time_order=True)
         ]
+        drives = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/drives"])]
+    # a run without faults: every drive in OP, AL status code 0, on every cycle
+    assert np.all(log["al_state"] == 8) and np.all(log["al_status_code"] == 0)
+    assert len(drives) == len(log)
+    assert all(d["al_state"] == ["OP"] * 6 and d["al_state_code"] == [8] * 6 for d in drives)
+    assert all(d["al_status_code"] == [0] * 6 for d in drives)
     assert len(cycles) == len(log) > 2000
     dtype = log.records.dtype
     for i, (log_time, fields) in enumerate(cycles):
@@ -167,3 +173,55 @@ def test_faults_and_state_changes_become_log_messages(tmp_path):
     fault_times = [t for t, entry in logs if "FAULT" in entry.message and "->" in entry.message]
     assert fault_times == [10**18 + 5_000_000]
     assert all(entry.level == 4 for _, entry in logs if "0x8130" in entry.message)  # ERROR
+
+
+def test_al_state_changes_become_log_messages(tmp_path):
+    """A synthetic log: drive b leaves OP at cycle 4 (SAFE-OP + ERROR, 0x001B), reports another code
+    at cycle 6 and is back in OP at cycle 8."""
+    from hil.mcap_export import export_mcap
+
+    records = np.zeros(10, dtype=record_dtype(2))
+    records["cycle"] = np.arange(10)
+    records["t_s"] = np.arange(10) * 1e-3
+    records["statusword"] = 0x0237  # Operation enabled
+    records["al_state"] = 8
+    records["al_state"][4:8, 1] = 0x14
+    records["al_status_code"][4:6, 1] = 0x001B
+    records["al_status_code"][6:8, 1] = 0x001A
+    log_path = tmp_path / "al.cyclelog"
+    write_cycle_log(log_path, records, {"joints": ["a", "b"], "period_s": 0.001, "start_unix_ns": 10**18})
+    export_mcap(log_path, tmp_path / "al.mcap")
+    with open(tmp_path / "al.mcap", "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        schema = next(s for s in reader.get_summary().schemas.values() if s.name == "foxglove.Log")
+        Log = protobuf_class(schema)
+        logs = [(m.log_time, Log.FromString(m.data)) for _, _, m in reader.iter_messages(topics=["/hil/log"])]
+        drives = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/drives"])]
+    al_logs = [(t, entry) for t, entry in logs if " AL " in entry.message]
+    assert [entry.message for _, entry in al_logs] == [
+        "cycle 4: b AL OP -> SAFE-OP + ERROR (0x14), AL status code 0x001B: Sync manager watchdog",
+        "cycle 6: b AL SAFE-OP + ERROR (0x14), AL status code 0x001A: Synchronization error",
+        "cycle 8: b AL SAFE-OP + ERROR -> OP (0x08)",
+    ]
+    assert [entry.level for _, entry in al_logs] == [4, 4, 2]  # ERROR while the error bit is set
+    assert [t for t, _ in al_logs] == [10**18 + k * 1_000_000 for k in (4, 6, 8)]
+    assert drives[4]["al_state"] == ["OP", "SAFE-OP + ERROR"] and drives[4]["al_state_code"] == [8, 0x14]
+    assert drives[4]["al_status_code"] == [0, 0x001B] and drives[9]["al_state"] == ["OP", "OP"]
+
+
+def test_a_version_1_log_exports_with_the_al_state_unknown(tmp_path):
+    from test_cyclelog import v1_dtype, write_v1_log
+
+    from hil.mcap_export import export_mcap
+
+    records = np.zeros(5, dtype=v1_dtype(2))
+    records["cycle"] = np.arange(5)
+    records["statusword"] = 0x0237
+    write_v1_log(tmp_path / "v1.cyclelog", records, {"joints": ["a", "b"], "period_s": 0.001})
+    export_mcap(tmp_path / "v1.cyclelog", tmp_path / "v1.mcap")
+    with open(tmp_path / "v1.mcap", "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        drives = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/drives"])]
+        cycle = json.loads(next(reader.iter_messages(topics=["/hil/cycle"]))[2].data)
+    assert len(drives) == 5 and all(d["al_state"] == ["UNKNOWN", "UNKNOWN"] for d in drives)
+    assert "al_state" not in cycle  # /hil/cycle: the fields as logged
