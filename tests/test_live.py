@@ -191,6 +191,7 @@ def test_live_feed_carries_the_runs_joint_positions(tmp_path):
     # drive states: Operation enabled throughout the tracked part
     drives = [json.loads(data) for topic, _, data in got["messages"] if topic == "/hil/drives"]
     assert drives and all(d["state"] == ["OPERATION_ENABLED"] * 6 for d in drives)
+    assert all(d["al_state"] == ["OP"] * 6 and d["al_status_code"] == [0] * 6 for d in drives)
     assert any(topic == "/tf" for topic, _, _ in got["messages"])
     description = [json.loads(data) for topic, _, data in got["messages"] if topic == "/robot_description"]
     assert description and "<robot" in description[0]["data"]
