@@ -139,6 +139,7 @@ class ShmServer(EmulatorService):
             if kind == KIND_MESSAGE and length <= SLOT_BYTES:
                 answer = self.handle(bytes(segment.bytes[REQ_OFFSET : REQ_OFFSET + length]), now_s)
                 # handle() loses a reply only by an injected fault; a ShmServer has no fault schedule
+                # (SHM_HAS_NO_FAULTS)
                 assert answer is not None
                 reply = answer
             else:

@@ -43,6 +43,10 @@ def cmd_emulate(args) -> int:
         raise ConfigError(f"--initial-q has {initial_q.size} values, the arm has {len(config.drives)} joints")
     # Everything the user gave is checked before the plant is built.
     faults = parse_faults(scenario_faults + (args.fault or []), len(config.drives), config.period_s)
+    if faults and args.transport == "shm":
+        from transport.shm_link import SHM_HAS_NO_FAULTS
+
+        raise ConfigError(f"--fault / [faults].inject: {SHM_HAS_NO_FAULTS}")
     if args.transport == "ethercat":
         import socket
 

@@ -34,7 +34,7 @@ from hilbase.errors import ConfigError, HilError
 from transport import cia402, pdo
 from transport.errors import LinkError, LinkLost, error_text
 from transport.scaling import DriveScaling
-from transport.shm_link import DEFAULT_SPIN_US, ShmLink, segment_path
+from transport.shm_link import DEFAULT_SPIN_US, SHM_HAS_NO_FAULTS, ShmLink, segment_path
 from transport.zmq_link import ZmqLink
 
 ENABLE_TIMEOUT_CYCLES = 2000
@@ -479,6 +479,8 @@ class DriveSession(CyclicBringUp):
         attaching = self.transport == "ethercat" or bool(
             endpoint or table.get("shm_endpoint" if self.transport == "shm" else "endpoint")
         )
+        if inject and self.transport == "shm":  # the same: the shm server has no fault schedule
+            raise ConfigError(f"faults {list(inject)}: {SHM_HAS_NO_FAULTS}")
         if inject and attaching:  # they would silently not happen
             raise ConfigError(
                 f"faults {list(inject)} (--fault / [faults].inject) reach only an emulator hil run "

@@ -214,6 +214,19 @@ def test_bad_fault_spec_on_the_command_line_is_one_line_before_anything_starts()
     assert "joint" in result.stderr and "[1, 6]" in result.stderr
 
 
+@pytest.mark.parametrize("command", ["emulate", "run"])
+def test_faults_over_shared_memory_are_refused_not_silently_dropped(command):
+    """The shm server has no fault schedule: hil emulate / hil run announced the faults and injected
+    none; now both refuse in one line before anything starts."""
+    target = str(DRIVES) if command == "emulate" else "configs/default.toml"
+    argv = [sys.executable, "-m", "hil.cli", command, target, "--transport", "shm"]
+    argv += ["--fault", "drive_fault:joint=2,code=0x2310,at=1s"]
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert result.returncode == 2, result.stderr
+    assert one_line(result.stderr), result.stderr
+    assert "shared-memory" in result.stderr and "--transport zmq" in result.stderr, result.stderr
+
+
 # -- a fault timeline over ZeroMQ -------------------------------------------------------------------
 TIMELINE = [
     "drive_fault:joint=3,code=0x2310,at=20c",

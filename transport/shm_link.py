@@ -61,6 +61,13 @@ SEGMENT_BYTES = REP_OFFSET + SLOT_BYTES
 KIND_PDO, KIND_MESSAGE = 1, 2
 SEQ_MASK = 0xFFFFFFFF
 SLICE_S = 1e-3  # longest sleep between peer checks
+# A lost or delayed reply would leave the link waiting on the one request/reply slot, so the shm
+# server takes no fault schedule; hil emulate and hil run refuse faults with it rather than inject
+# nothing.
+SHM_HAS_NO_FAULTS = (
+    "fault injection runs over ZeroMQ or EtherCAT (--transport zmq / ethercat); the shared-memory "
+    "server has no fault schedule"
+)
 # No spin by default: on a machine shared with other work a spinning waiter takes the CPU its peer
 # needs (measured slower here); on a dedicated machine [transport].spin_us = 100-200 gives ~1 µs hand-offs.
 DEFAULT_SPIN_US = 0.0
