@@ -225,8 +225,9 @@ def judge_ethercat_run(code: int, stderr: str, log, wire_trips: list[str], gap_s
 
 # Opt-in (HIL_REALTIME_SOAK=1, as root): on this 2-core VM loaded by other work (load 4.5-6), 8 of
 # 20 runs had a gap over 10 ms after OP and one run of two tripped the SM watchdog (100 ms without
-# outputs), while a quiet machine gave 10 of 10 with gaps of 3.2-7.4 ms. The gaps are the machine's
-# stalls, which a shared CI host cannot promise to keep away; run it on the machine you deploy on.
+# outputs), while a quiet machine gave 10 of 10 with gaps of 3.2-7.4 ms, and an idle one 40 of 40
+# at 2.5-7.5 ms. The gaps are the machine's stalls, which a shared CI host cannot promise to keep
+# away; run it on the machine you deploy on.
 # (Not marked root: that marker would make CI run it; HIL_REQUIRE_ROOT_TESTS removes root skips.)
 @pytest.mark.slow
 @pytest.mark.skipif(
