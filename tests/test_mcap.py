@@ -148,9 +148,25 @@ def test_hil_export_writes_the_same_file_as_run_mcap(run_with_mcap, tmp_path):
     assert out.read_bytes() == mcap_path.read_bytes()
 
 
+def export_synthetic(stem, records) -> tuple[list, list[dict]]:
+    """Write records (joints a, b; 1 ms; start at 10**18 ns) as STEM.cyclelog, export STEM.mcap, and
+    read back (log time, foxglove.Log) of /hil/log and the decoded /hil/drives messages."""
+    from hil.mcap_export import export_mcap
+
+    log_path, mcap_path = stem.with_suffix(".cyclelog"), stem.with_suffix(".mcap")
+    write_cycle_log(log_path, records, {"joints": ["a", "b"], "period_s": 0.001, "start_unix_ns": 10**18})
+    export_mcap(log_path, mcap_path)
+    with open(mcap_path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        schema = next(s for s in reader.get_summary().schemas.values() if s.name == "foxglove.Log")
+        Log = protobuf_class(schema)
+        logs = [(m.log_time, Log.FromString(m.data)) for _, _, m in reader.iter_messages(topics=["/hil/log"])]
+        drives = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/drives"])]
+    return logs, drives
+
+
 def test_faults_and_state_changes_become_log_messages(tmp_path):
     """A synthetic log (no scenario, so no 3D): a drive faults with 0x8130 at cycle 5."""
-    from hil.mcap_export import export_mcap
 
     records = np.zeros(10, dtype=record_dtype(2))
     records["cycle"] = np.arange(10)
@@ -158,14 +174,7 @@ def test_faults_and_state_changes_become_log_messages(tmp_path):
     records["statusword"] = 0x0237  # Operation enabled
     records["statusword"][5:, 1] = 0x0218  # Fault
     records["error_code"][5:, 1] = 0x8130
-    log_path = tmp_path / "fault.cyclelog"
-    write_cycle_log(log_path, records, {"joints": ["a", "b"], "period_s": 0.001, "start_unix_ns": 10**18})
-    export_mcap(log_path, tmp_path / "fault.mcap")
-    with open(tmp_path / "fault.mcap", "rb") as stream:
-        reader = make_reader(stream, validate_crcs=True)
-        schema = next(s for s in reader.get_summary().schemas.values() if s.name == "foxglove.Log")
-        Log = protobuf_class(schema)
-        logs = [(m.log_time, Log.FromString(m.data)) for _, _, m in reader.iter_messages(topics=["/hil/log"])]
+    logs, _ = export_synthetic(tmp_path / "fault", records)
     texts = [entry.message for _, entry in logs]
     assert texts[0] == "cycle 0: drives a OPERATION_ENABLED, b OPERATION_ENABLED"
     assert any("b OPERATION_ENABLED -> FAULT" in t and "0x0218" in t for t in texts)
@@ -178,7 +187,6 @@ def test_faults_and_state_changes_become_log_messages(tmp_path):
 def test_al_state_changes_become_log_messages(tmp_path):
     """A synthetic log: drive b leaves OP at cycle 4 (SAFE-OP + ERROR, 0x001B), reports another code
     at cycle 6 and is back in OP at cycle 8."""
-    from hil.mcap_export import export_mcap
 
     records = np.zeros(10, dtype=record_dtype(2))
     records["cycle"] = np.arange(10)
@@ -188,15 +196,7 @@ def test_al_state_changes_become_log_messages(tmp_path):
     records["al_state"][4:8, 1] = 0x14
     records["al_status_code"][4:6, 1] = 0x001B
     records["al_status_code"][6:8, 1] = 0x001A
-    log_path = tmp_path / "al.cyclelog"
-    write_cycle_log(log_path, records, {"joints": ["a", "b"], "period_s": 0.001, "start_unix_ns": 10**18})
-    export_mcap(log_path, tmp_path / "al.mcap")
-    with open(tmp_path / "al.mcap", "rb") as stream:
-        reader = make_reader(stream, validate_crcs=True)
-        schema = next(s for s in reader.get_summary().schemas.values() if s.name == "foxglove.Log")
-        Log = protobuf_class(schema)
-        logs = [(m.log_time, Log.FromString(m.data)) for _, _, m in reader.iter_messages(topics=["/hil/log"])]
-        drives = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/hil/drives"])]
+    logs, drives = export_synthetic(tmp_path / "al", records)
     al_logs = [(t, entry) for t, entry in logs if " AL " in entry.message]
     assert [entry.message for _, entry in al_logs] == [
         "cycle 4: b AL OP -> SAFE-OP + ERROR (0x14), AL status code 0x001B: Sync manager watchdog",

@@ -52,6 +52,7 @@ class ZmqLink:
         # per drive, AL status and AL status code as the last reply says (transport/link.py)
         self.al_state = np.zeros(0, dtype=np.uint8)
         self.al_status_code = np.zeros(0, dtype=np.uint16)
+        self._al_all_op = False
 
     @property
     def is_open(self) -> bool:
@@ -81,6 +82,7 @@ class ZmqLink:
         self.cycle = 0
         self.al_state = np.zeros(self.n_drives, dtype=np.uint8)  # not known before process data
         self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
+        self._al_all_op = False  # al_state says OP for every drive, codes 0
 
     def _request(self, message: dict, matches) -> dict:
         self._send(message)
@@ -169,9 +171,12 @@ class ZmqLink:
         # LRW counts +3 per slave in OP; a SAFE-OP slave does not take outputs). A short one comes
         # with "al": [slave, AL status, AL status code] of each slave out of OP.
         wkc, expected = reply.get("wkc"), 3 * self.n_drives
-        self.al_state[:] = al.OP
-        self.al_status_code[:] = 0
-        if isinstance(wkc, int) and wkc != expected:
+        short = isinstance(wkc, int) and wkc != expected
+        if short or not self._al_all_op:  # the arrays are rewritten only when they change
+            self.al_state[:] = al.OP
+            self.al_status_code[:] = 0
+            self._al_all_op = not short
+        if short:
             states = []
             for entry in reply.get("al") or []:
                 if not (isinstance(entry, list) and len(entry) == 3 and all(type(v) is int for v in entry)):
