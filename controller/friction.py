@@ -19,7 +19,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["FrictionModel"]
+from . import kernels
+
+__all__ = ["FrictionModel", "friction_sign"]
+
+
+def friction_sign(qd, sign_velocity_rad_s: float) -> np.ndarray:
+    """sign(q̇) of the friction model, any shape: exact for v = 0, tanh(q̇/v) for v > 0 (computed
+    as tanh(q̇ · (1/v)), glibc's tanh: kernels.friction_sign, the same as the controller's torque)."""
+    v = float(sign_velocity_rad_s)
+    return _sign(qd, 1.0 / v if v > 0.0 else 0.0)
+
+
+def _sign(qd, inv_v: float) -> np.ndarray:
+    qd = np.asarray(qd, dtype=np.float64)
+    flat = np.ascontiguousarray(qd).reshape(-1)
+    out = np.empty_like(flat)
+    kernels.friction_sign(flat, inv_v, out)
+    return out.reshape(qd.shape)
+
 
 _PARAMS = ("fv1", "fv2", "fc", "fo")
 
@@ -43,6 +61,9 @@ class FrictionModel:
     fo: np.ndarray  # N·m
     sign_velocity_rad_s: float = 0.0  # 0 → exact sign(); v > 0 → tanh(q̇/v)
     _inv_v: float = field(init=False, repr=False, compare=False, default=0.0)
+    _table: np.ndarray = field(
+        init=False, repr=False, compare=False, default_factory=lambda: np.zeros((4, 0))
+    )
 
     def __post_init__(self) -> None:
         self.fv1 = _as_vector("fv1", self.fv1, None)
@@ -50,6 +71,10 @@ class FrictionModel:
         self.fv2 = _as_vector("fv2", self.fv2, n)
         self.fc = _as_vector("fc", self.fc, n)
         self.fo = _as_vector("fo", self.fo, n)
+        # one table for the compiled torque (kernels.friction_torque); the four fields are its rows,
+        # so an in-place change of a field is seen by both
+        self._table = np.stack([self.fv1, self.fv2, self.fc, self.fo])
+        self.fv1, self.fv2, self.fc, self.fo = self._table
         v = float(self.sign_velocity_rad_s)
         if not (np.isfinite(v) and v >= 0.0):
             raise ValueError(f"FrictionModel.sign_velocity_rad_s = {v} must be >= 0 (0 = exact sign)")
@@ -94,25 +119,28 @@ class FrictionModel:
     # ------------------------------------------------------------------ evaluation
     def sign(self, qd: np.ndarray) -> np.ndarray:
         """sign(q̇) as used by the model: exact, or tanh(q̇/v) when smoothed."""
-        if self._inv_v:
-            return np.tanh(np.multiply(qd, self._inv_v))
-        return np.sign(qd)
+        return _sign(qd, self._inv_v)
 
     def torque(self, qd: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """f(q̇) [N·m] = fv1·q̇ + s·(fv2·q̇² + fc) + fo, s = sign(q̇) (or its tanh smoothing).
 
         Returns a new array unless ``out`` (length n, not aliasing ``qd``) is given.
         """
-        qd = np.asarray(qd, dtype=np.float64)
-        s = self.sign(qd)
-        out = np.multiply(qd, qd, out=out)
-        out *= self.fv2
-        out += self.fc
-        out *= s
-        np.multiply(self.fv1, qd, out=s)  # s is a temporary: reuse it
-        out += s
-        out += self.fo
+        qd = np.ascontiguousarray(qd, dtype=np.float64)
+        if out is None:
+            out = np.empty_like(qd)
+        kernels.friction_torque(qd, self._inv_v, self._table, out)
         return out
+
+    @property
+    def inv_v(self) -> float:
+        """1 / sign_velocity_rad_s, or 0 for the exact sign."""
+        return self._inv_v
+
+    @property
+    def table(self) -> np.ndarray:
+        """The parameters as rows (fv1, fv2, fc, fo) × joints, for the compiled kernels."""
+        return self._table
 
     def regressor(self, qd: np.ndarray) -> np.ndarray:
         """Y_f (n × 4n) with f(q̇) = Y_f @ to_vector(); row j has [q̇_j, s_j q̇_j², s_j, 1] in 4j..4j+3."""

@@ -45,8 +45,9 @@ applies it (and the measurement is not delayed to match). If the caller alters t
 saturation), it calls ``set_applied_torque(tau_applied)`` right after ``step`` so the observer sees
 the applied torque.
 
-Inputs to ``step`` are numpy float64 arrays of length n (not converted, for speed). Returned τ and
-exposed ``d_hat`` are fresh arrays, never modified afterwards.
+Inputs to ``step`` are contiguous numpy float64 arrays of length n (not converted, for speed). The
+returned τ is a fresh array, never modified afterwards; ``d_hat`` is the observer's own, updated in
+place by the next step (copy it to keep it). The arithmetic is compiled (kernels.py).
 """
 
 from __future__ import annotations
@@ -56,10 +57,10 @@ from collections.abc import Mapping
 from typing import Protocol
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf, dpotrs
 
 from hilbase.errors import ConfigError
 
+from . import kernels
 from .model import RigidBodyModel
 from .observers import NonlinearDisturbanceObserver, SuperTwistingObserver
 
@@ -131,6 +132,8 @@ class _ObserverLaw:
     """Bookkeeping shared by the observer-based laws: command history and warm-up."""
 
     observer: SuperTwistingObserver | NonlinearDisturbanceObserver  # set by each subclass
+    _gains: np.ndarray  # the observer's constant rows + the law's (kq, kv), for its fused update
+    nominal_at_desired: bool  # n̂ at (q_d, q̇_d) (PPC, eq. 21) or at the measured (q, q̇) (eq. 23)
 
     def __init__(self, model: RigidBodyModel, period_s: float, input_delay_steps: int) -> None:
         self.model = model
@@ -141,6 +144,7 @@ class _ObserverLaw:
         self._k = 0  # steps since reset
         self._last_m: np.ndarray | None = None
         self._last_n: np.ndarray | None = None
+        self._cholesky = np.zeros((self.n, self.n))  # set_applied_torque's work space
 
     @property
     def d_hat(self) -> np.ndarray:
@@ -154,20 +158,25 @@ class _ObserverLaw:
             a.fill(0.0)
         self._k = 0
 
-    def _observe(self, qd: np.ndarray) -> np.ndarray:
-        slot = self._k % self.input_delay_steps  # holds the command of step k − delay
-        if self._k >= self.input_delay_steps:
-            return self.observer.update(qd, self._hist[slot])
-        # No torque of ours has reached the plant yet: track the velocity, keep d̂ = 0.
-        self.observer.reset(qd)
-        return self.observer.d_hat
-
-    def _finish(self, m: np.ndarray, a: np.ndarray, n_hat: np.ndarray) -> np.ndarray:
-        self._hist[self._k % self.input_delay_steps] = a
-        self._k += 1
-        self._last_m, self._last_n = m, n_hat
-        tau = m.dot(a)
-        tau += n_hat
+    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
+        """The observer's update with the command of step k − delay, this step's acceleration
+        command a = ((kq e + kv ė) + q̈_d) − d̂ with the new d̂ (one compiled call, written over the
+        old command in the history), then τ = M(q) a + n̂ with n̂ at the measured or the desired
+        state (``nominal_at_desired``)."""
+        k = self._k
+        a = self._hist[k % self.input_delay_steps]
+        if k >= self.input_delay_steps:
+            self.observer.fused_update(q, qd, q_d, qd_d, qdd_d, a, self._gains)
+        else:  # no torque of ours has reached the plant yet: track the velocity, keep d̂ = 0
+            self.observer.reset(qd)
+            kernels.feedback_accel(
+                q, qd, q_d, qd_d, qdd_d, self.observer.d_hat, self._gains[-2], self._gains[-1], a
+            )
+        self._k = k + 1
+        if self.nominal_at_desired:
+            tau, self._last_m, self._last_n = self.model.computed_torque(q, a, q_d, qd_d)
+        else:
+            tau, self._last_m, self._last_n = self.model.computed_torque(q, a, q, qd)
         return tau
 
     def set_applied_torque(self, tau_applied: np.ndarray) -> None:
@@ -175,13 +184,10 @@ class _ObserverLaw:
         applied (e.g. after saturation): a = M(q)⁻¹(τ_applied − n̂) with that step's M and n̂."""
         if self._k == 0 or self._last_m is None or self._last_n is None:
             raise RuntimeError("set_applied_torque() called before step()")
-        rhs = np.subtract(tau_applied, self._last_n, dtype=np.float64)
-        chol, info = dpotrf(self._last_m)  # M is SPD: Cholesky + solve, ~2.5 µs for 6 joints
-        if info == 0:
-            a, info = dpotrs(chol, rhs)
-        if info != 0:
-            a = np.linalg.solve(self._last_m, rhs)
-        self._hist[(self._k - 1) % self.input_delay_steps] = a
+        a = self._hist[(self._k - 1) % self.input_delay_steps]
+        tau_applied = np.ascontiguousarray(tau_applied, dtype=np.float64)
+        if not kernels.solve_spd(self._last_m, tau_applied, self._last_n, self._cholesky, a):
+            a[:] = np.linalg.solve(self._last_m, tau_applied - self._last_n)  # M not SPD: LU
 
 
 class IdcPid:
@@ -203,6 +209,8 @@ class IdcPid:
         self.kd = _gain_vector("kd", kd, n)
         self._integral = np.zeros(n)  # Σ h·e_k  [rad·s]
         self.d_hat = np.zeros(n)
+        self._gains = np.stack([np.full(n, self.period_s), self.kp, self.ki, self.kd])  # kernels.pid_feedback
+        self._a = np.empty(n)
 
     @property
     def integral(self) -> np.ndarray:
@@ -213,19 +221,8 @@ class IdcPid:
         self._integral = np.zeros(self.n)
 
     def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
-        e = q_d - q
-        integ = self.period_s * e
-        integ += self._integral
-        self._integral = integ
-        a = self.kp * e
-        a += self.ki * integ
-        ed = qd_d - qd
-        ed *= self.kd
-        a += ed
-        a += qdd_d
-        tau = self.model.mass_matrix(q).dot(a)
-        tau += self.model.nonlinear_effects(q, qd)
-        return tau
+        kernels.pid_feedback(q, qd, q_d, qd_d, qdd_d, self._integral, self._a, self._gains)
+        return self.model.computed_torque(q, self._a, q, qd)[0]
 
     def set_applied_torque(self, tau_applied: np.ndarray) -> None:
         pass  # no observer
@@ -240,6 +237,8 @@ class IdcNdo(_ObserverLaw):
     Args: kp [s⁻²], kd [s⁻¹], ld [rad/s] per joint (scalars broadcast).
     """
 
+    nominal_at_desired = False
+
     def __init__(
         self, model: RigidBodyModel, period_s: float, kp, kd, ld, *, input_delay_steps: int = 1
     ) -> None:
@@ -249,17 +248,7 @@ class IdcNdo(_ObserverLaw):
         self.kd = _gain_vector("kd", kd, n)
         self.observer = NonlinearDisturbanceObserver(n, self.period_s, _gain_vector("ld", ld, n))
         self.ld = self.observer.ld
-
-    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
-        d_hat = self._observe(qd)
-        a = q_d - q
-        a *= self.kp
-        ed = qd_d - qd
-        ed *= self.kd
-        a += ed
-        a += qdd_d
-        a -= d_hat
-        return self._finish(self.model.mass_matrix(q), a, self.model.nonlinear_effects(q, qd))
+        self._gains = np.vstack([self.observer._gains, self.kp, self.kd])
 
 
 class PpcStdo(_ObserverLaw):
@@ -276,6 +265,8 @@ class PpcStdo(_ObserverLaw):
     per joint (κ1 = 1.5√L, κ2 = 1.1L).
     """
 
+    nominal_at_desired = True
+
     def __init__(
         self, model: RigidBodyModel, period_s: float, k1, k2, tp_s, lipschitz, *, input_delay_steps: int = 1
     ) -> None:
@@ -289,17 +280,7 @@ class PpcStdo(_ObserverLaw):
         self.kv = self.k2 / self.tp_s  # s⁻¹
         self.observer = SuperTwistingObserver(n, self.period_s, _gain_vector("lipschitz", lipschitz, n))
         self.lipschitz = self.observer.lipschitz
-
-    def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
-        d_hat = self._observe(qd)
-        a = q_d - q
-        a *= self.kq
-        ed = qd_d - qd
-        ed *= self.kv
-        a += ed
-        a += qdd_d
-        a -= d_hat
-        return self._finish(self.model.mass_matrix(q), a, self.model.feedforward_desired(q_d, qd_d))
+        self._gains = np.vstack([self.observer._gains, self.kq, self.kv])
 
 
 # ---------------------------------------------------------------------------------- factory

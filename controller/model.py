@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from . import kernels
 from .friction import FrictionModel
 
 __all__ = ["RigidBodyModel"]
@@ -48,6 +49,7 @@ class RigidBodyModel:
         self.friction = friction
         self.data = pin_model.createData()
         n = pin_model.nv
+        self._n = n
         self._zero = np.zeros(n)
         self._buf = np.zeros(n)
         self._lower = np.tril(np.ones((n, n), dtype=bool), -1)
@@ -89,6 +91,20 @@ class RigidBodyModel:
         tau = pin.rnea(self.pin_model, self.data, q, qd, self._zero)
         tau += self.friction.torque(qd, out=self._buf)
         return tau
+
+    def computed_torque(
+        self, q: np.ndarray, a: np.ndarray, q_n: np.ndarray, qd_n: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """τ = M(q) a + n̂ with n̂ = C(q_n, q̇_n) q̇_n + G(q_n) + f(q̇_n): the torque of the laws
+        (eqs. 21-23, n̂ at the measured or the desired state). Returns (τ, M(q), n̂), each fresh:
+        ``mass_matrix(q).dot(a) + nonlinear_effects(q_n, qd_n)`` in one compiled call after
+        pinocchio's two (kernels.nominal_torque; M a summed in joint order, not by BLAS)."""
+        pin_model, data = self.pin_model, self.data
+        m = pin.crba(pin_model, data, q)
+        n_hat = pin.rnea(pin_model, data, q_n, qd_n, self._zero)
+        tau = np.empty(self._n)
+        kernels.nominal_torque(m, a, n_hat, qd_n, self.friction._inv_v, self.friction._table, tau)
+        return tau, m, n_hat
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """G(q) [N·m]."""

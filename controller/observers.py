@@ -14,8 +14,10 @@ Timing convention of ``update(qd_measured, u_nom)``: ``qd_measured`` is the velo
 (t_k), ``u_nom`` the commanded acceleration that was held over the period that ended now
 [t_k − h, t_k]. After the call ``d_hat`` estimates d over that period.
 
-Arrays exposed (``d_hat``, ``w_hat``, ``z``) are replaced, never written in place, so a caller may keep
-a reference to them as a snapshot.
+``update`` replaces the arrays it exposes (``d_hat``, ``w_hat``, ``z``), never writes them in place,
+so a caller may keep a reference as a snapshot. ``fused_update`` (a law's step, one compiled call
+with the law's feedback, kernels.py) updates them in place: the law's ``d_hat`` is valid until its
+next step.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import math
 import numpy as np
 
 from hilbase.errors import ConfigError
+
+from . import kernels
 
 __all__ = ["SuperTwistingObserver", "NonlinearDisturbanceObserver"]
 
@@ -110,7 +114,8 @@ class SuperTwistingObserver:
         self._c = self.h * self.h * self.kappa2
         self._neg_h = np.full(self.n, -self.h)
         self._inv_h = np.full(self.n, 1.0 / self.h)
-        self._zeros = np.zeros(self.n)
+        # the step's constants, one row each, in the order kernels.STDO_ROWS names them
+        self._gains = np.stack([self._neg_h, self._c, self._a2_4, self._a_2, self._inv_h])
         self.w_hat = np.zeros(self.n)  # velocity estimate ŵ [rad/s]
         self.d_hat = np.zeros(self.n)  # disturbance estimate d̂ [rad/s²]
 
@@ -120,32 +125,20 @@ class SuperTwistingObserver:
         self.d_hat = np.zeros(self.n) if d_hat is None else np.array(d_hat, dtype=np.float64).reshape(self.n)
 
     def update(self, qd_measured: np.ndarray, u_nom: np.ndarray) -> np.ndarray:
-        """Advance one period; returns the new d̂ [rad/s²] (also in ``self.d_hat``)."""
-        # b = y − x − h (u + z)
-        b = u_nom + self.d_hat
-        b *= self._neg_h
-        b += qd_measured
-        b -= self.w_hat
-        s = np.sign(b)
-        # m = max(|b| − c, 0);  r = m / (a/2 + √(a²/4 + m))  (= 2m / (a + √(a² + 4m)))
-        m = np.abs(b)
-        m -= self._c
-        np.maximum(m, self._zeros, out=m)
-        r = np.add(m, self._a2_4)
-        np.sqrt(r, out=r)
-        r += self._a_2
-        np.divide(m, r, out=r)
-        # x⁺ = y − sign(b) r²
-        r *= r
-        r *= s
-        self.w_hat = np.subtract(qd_measured, r, out=r)
-        # z⁺ = z + clip(b, −c, c)/h,  clip(b, −c, c) = b − sign(b)·m
-        m *= s
-        b -= m
-        b *= self._inv_h
-        b += self.d_hat
-        self.d_hat = b
-        return b
+        """Advance one period; returns the new d̂ [rad/s²] (also in ``self.d_hat``).
+
+        Per joint, with b = y − x − h (u + z), m = max(|b| − c, 0), r = m / (a/2 + √(a²/4 + m)):
+        x⁺ = y − sign(b) r², z⁺ = z + clip(b, −c, c)/h (kernels.stdo_update)."""
+        w_hat, d_hat = np.empty(self.n), np.empty(self.n)
+        kernels.stdo_update(qd_measured, u_nom, self.w_hat, self.d_hat, self._gains, w_hat, d_hat)
+        self.w_hat, self.d_hat = w_hat, d_hat
+        return d_hat
+
+    def fused_update(self, q, qd, q_d, qd_d, qdd_d, command: np.ndarray, law_gains: np.ndarray) -> None:
+        """This update and a law's feedback in one compiled call (laws.py): ŵ, d̂ updated in place
+        with ``command`` (the acceleration command of step k − delay), which is then overwritten
+        with a = ((kq e + kv ė) + q̈_d) − d̂; ``law_gains`` = this observer's rows + (kq, kv)."""
+        kernels.stdo_feedback(q, qd, q_d, qd_d, qdd_d, command, self.w_hat, self.d_hat, law_gains)
 
 
 class NonlinearDisturbanceObserver:
@@ -188,6 +181,7 @@ class NonlinearDisturbanceObserver:
         self._c_prev = alpha * self.ld - beta  # on q̇_{k−1}
         self._c_now = beta - self.ld  # on q̇_k
         self._c_u = -(1.0 - alpha)  # on u_nom
+        self._gains = np.stack([alpha, self._c_prev, self._c_now, self._c_u, self.ld])  # kernels.ndo_update
         self.z = np.zeros(self.n)
         self._qd_prev = np.zeros(self.n)
         self.d_hat = np.zeros(self.n)
@@ -200,12 +194,12 @@ class NonlinearDisturbanceObserver:
 
     def update(self, qd_measured: np.ndarray, u_nom: np.ndarray) -> np.ndarray:
         """Advance one period; returns the new d̂ [rad/s²] (also in ``self.d_hat``)."""
-        z = self.z * self._alpha
-        z += self._c_prev * self._qd_prev
-        z += self._c_now * qd_measured
-        z += self._c_u * u_nom
-        self.z = z
-        self._qd_prev = qd_measured.copy()
-        self.d_hat = d = self.ld * qd_measured
-        d += z
-        return d
+        z, d_hat = np.empty(self.n), np.empty(self.n)
+        kernels.ndo_update(qd_measured, u_nom, self.z, self._qd_prev, self._gains, z, d_hat)
+        self.z, self.d_hat, self._qd_prev = z, d_hat, qd_measured.copy()
+        return d_hat
+
+    def fused_update(self, q, qd, q_d, qd_d, qdd_d, command: np.ndarray, law_gains: np.ndarray) -> None:
+        """This update and a law's feedback in one compiled call, as SuperTwistingObserver's; z,
+        q̇_prev and d̂ updated in place."""
+        kernels.ndo_feedback(q, qd, q_d, qd_d, qdd_d, command, self.z, self._qd_prev, self.d_hat, law_gains)

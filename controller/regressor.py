@@ -52,7 +52,7 @@ import numpy as np
 import pinocchio as pin
 import scipy.linalg as sla
 
-from .friction import FrictionModel
+from .friction import FrictionModel, friction_sign
 
 __all__ = [
     "INERTIAL_FIELDS",
@@ -193,11 +193,6 @@ def _column_permutation(n: int) -> np.ndarray:
         perm[block + ARMATURE_OFFSET] = 10 * n + j
         perm[block + FRICTION_OFFSET : block + PARAMS_PER_JOINT] = 11 * n + 4 * j + np.arange(4)
     return perm
-
-
-def friction_sign(qd: np.ndarray, sign_velocity_rad_s: float) -> np.ndarray:
-    """sign(q̇) of the friction model: exact for v = 0, tanh(q̇/v) for v > 0."""
-    return np.tanh(qd / sign_velocity_rad_s) if sign_velocity_rad_s > 0.0 else np.sign(qd)
 
 
 def standard_regressor(

@@ -445,9 +445,8 @@ class _Loop:
         pipelined = self.opts.runs_pipelined(self.mode) and link.pipelined
         realtime, steps, period_s = self.realtime, self.steps, self.period_s
         counts_per_rad = np.array(scaling.counts_per_rad, dtype=np.float64)
-        nm_per_permille = np.array(scaling.nm_per_permille, dtype=np.float64)
         quantise = TorqueQuantiser(scaling)
-        divide, multiply, now, sample = np.divide, np.multiply, time.monotonic_ns, self.reference.sample
+        divide, now, sample = np.divide, time.monotonic_ns, self.reference.sample
         record = _Record(self.writer, link)
         monitor = CycleMonitor(stats, self.console, period_s, steps)
         self.monitor = monitor
@@ -493,7 +492,7 @@ class _Loop:
             # compute
             tau = law.step(q, qd, q_d, qd_d, qdd_d)
             permille = quantise(tau)
-            law.set_applied_torque(multiply(permille, nm_per_permille))  # the torque the drive is sent
+            law.set_applied_torque(quantise.applied_nm)  # the torque the drive is sent
             rx["target_torque"] = permille
             t2 = now()
             # write (and, not pipelined, bring back the next inputs)

@@ -215,6 +215,24 @@ def test_set_applied_torque_feeds_the_observer(model):
     np.testing.assert_allclose(laws[2].d_hat, expected, atol=1e-9)
 
 
+def test_the_compiled_spd_solve_equals_lapack_and_refuses_an_indefinite_matrix():
+    """set_applied_torque's a = M⁻¹(τ − n̂) (controller/kernels.py: Cholesky and two triangular
+    solves in joint order): the numbers of a general solver, and False where M is not SPD."""
+    from controller.kernels import solve_spd
+
+    rng = np.random.default_rng(11)
+    work, a = np.zeros((6, 6)), np.zeros(6)
+    for _ in range(200):
+        root = rng.normal(size=(6, 6))
+        m = root @ root.T + 0.05 * np.eye(6)
+        tau, n_hat = rng.normal(size=6), rng.normal(size=6)
+        assert solve_spd(m, tau, n_hat, work, a)
+        np.testing.assert_allclose(m @ a, tau - n_hat, rtol=1e-9, atol=1e-9)
+    indefinite = np.diag([1.0, 2.0, -1.0, 1.0, 1.0, 1.0])
+    assert not solve_spd(indefinite, np.ones(6), np.zeros(6), work, a)
+    assert not solve_spd(np.full((6, 6), np.nan), np.ones(6), np.zeros(6), work, a)
+
+
 # ---------------------------------------------------------------------------------- make_law / gains
 def _default_tables():
     with open(ROOT / "configs" / "default.toml", "rb") as f:

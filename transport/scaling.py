@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 INT16_MAX = 32767
@@ -86,25 +87,37 @@ class DriveScaling:
         return np.asarray(counts_per_s, dtype=float) / self.counts_per_rad
 
 
+@numba.njit(
+    "boolean(float64[::1], float64[::1], float64[::1], int16[::1], float64[::1])", cache=True, nogil=True
+)
+def _quantise(torque_nm, nm_per_permille, limit, permille, applied_nm):
+    """torque_to_permille's arithmetic for every joint (rint, then the clamp), and the torque that
+    per mille stands for; False (nothing written that counts) if a torque is not finite."""
+    for i in range(torque_nm.shape[0]):
+        if not math.isfinite(torque_nm[i]):
+            return False
+    for i in range(torque_nm.shape[0]):
+        x = min(np.rint(torque_nm[i] / nm_per_permille[i]), limit[i])
+        x = max(x, -limit[i])
+        permille[i] = np.int16(x)
+        applied_nm[i] = permille[i] * nm_per_permille[i]
+    return True
+
+
 class TorqueQuantiser:
     """``DriveScaling.torque_to_permille`` for the cyclic loop: the divisor and the limits computed
-    once, in-place numpy calls, no per-call validation beyond one finiteness test of the sum. The
-    same numbers (tests/test_scaling.py pins the two equal), about 3x cheaper for six joints."""
+    once, one compiled call (tests/test_scaling.py pins the two equal). ``applied_nm`` is the torque
+    the last per mille values stand for (what the drives are sent, for the observers)."""
 
     def __init__(self, scaling: DriveScaling) -> None:
         self.scaling = scaling
         self.nm_per_permille = np.array(scaling.nm_per_permille, dtype=np.float64)
         self.limit = np.minimum(scaling.max_torque_permille, INT16_MAX).astype(np.float64)
-        self.neg_limit = -self.limit
-        self._x = np.empty_like(self.nm_per_permille)
+        self.applied_nm = np.zeros_like(self.nm_per_permille)
 
     def __call__(self, torque_nm: np.ndarray) -> np.ndarray:
         """Joint torque → int16 per mille (a new array); a non-finite torque raises ValueError."""
-        if not math.isfinite(torque_nm.sum()):
+        permille = np.empty(len(self.limit), dtype=np.int16)
+        if not _quantise(torque_nm, self.nm_per_permille, self.limit, permille, self.applied_nm):
             return self.scaling.torque_to_permille(torque_nm)  # raises, naming the torque
-        x = self._x
-        np.divide(torque_nm, self.nm_per_permille, out=x)
-        np.rint(x, out=x)
-        np.minimum(x, self.limit, out=x)
-        np.maximum(x, self.neg_limit, out=x)
-        return x.astype(np.int16)
+        return permille

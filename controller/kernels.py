@@ -1,0 +1,238 @@
+"""The control laws' per-cycle arithmetic, compiled with numba.
+
+Six joints of elementwise arithmetic done as numpy calls cost about forty ufunc dispatches per
+cycle (0.3-1.5 µs each on the 2-core VM), several times pinocchio's own crba + rnea. Here each law's
+arithmetic is one or two compiled calls. The results are the same bits as the numpy code they
+replace: the same IEEE operations in the same order per element (the comments give each
+expression's grouping), no fastmath (no fused multiply-add, no reassociation), with two
+exceptions that round differently in the last bit: tanh is glibc's (numpy's SIMD tanh differs from
+it in about a quarter of all inputs) and M a is summed in joint order (OpenBLAS's dgemv orders and
+fuses its sums its own way). Either, kept as a numpy or BLAS call, costs as much as pinocchio's
+crba on six joints.
+
+Signatures are explicit, so the kernels compile when this module is imported (once per machine:
+``cache=True`` keeps the machine code in ``__pycache__``), never inside a real-time cycle.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+__all__ = [
+    "STDO_ROWS",
+    "NDO_ROWS",
+    "stdo_update",
+    "ndo_update",
+    "feedback_accel",
+    "stdo_feedback",
+    "ndo_feedback",
+    "pid_feedback",
+    "nominal_torque",
+    "friction_sign",
+    "friction_torque",
+    "solve_spd",
+]
+
+_V = "float64[::1]"
+_M = "float64[:, ::1]"
+
+
+def _kernel(signature: str):
+    """An eagerly compiled, cached kernel (see the module doc)."""
+    return nb.njit(signature, cache=True, nogil=True, error_model="numpy")
+
+
+# a per-joint helper, compiled into the kernels that call it
+_inline = nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+
+# Rows of the super-twisting observer's constant table (SuperTwistingObserver._gains).
+STDO_ROWS = ("neg_h", "c", "a2_4", "a_2", "inv_h")
+# Rows of the nonlinear disturbance observer's (NonlinearDisturbanceObserver._gains).
+NDO_ROWS = ("alpha", "c_prev", "c_now", "c_u", "ld")
+
+
+@_inline
+def _stdo_joint(qd, u, w, d, neg_h, c, a2_4, a_2, inv_h):
+    """One joint of the implicit super-twisting step (observers.py gives the derivation):
+    returns (ŵ⁺, d̂⁺)."""
+    b = (u + d) * neg_h + qd - w  # b = y − x − h (u + z)
+    s = np.sign(b)
+    m = abs(b) - c
+    if m < 0.0:  # max(|b| − c, 0); a NaN stays NaN, as with np.maximum
+        m = 0.0
+    r = m / (np.sqrt(m + a2_4) + a_2)
+    w_new = qd - r * r * s  # x⁺ = y − sign(b) r²
+    d_new = (b - m * s) * inv_h + d  # z⁺ = z + clip(b, −c, c)/h
+    return w_new, d_new
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_M}, {_V}, {_V})")
+def stdo_update(qd, u, w_hat, d_hat, gains, w_out, d_out):
+    """Super-twisting observer step for every joint: (ŵ, d̂) → (w_out, d_out); gains rows STDO_ROWS."""
+    for i in range(qd.shape[0]):
+        w_out[i], d_out[i] = _stdo_joint(
+            qd[i], u[i], w_hat[i], d_hat[i], gains[0, i], gains[1, i], gains[2, i], gains[3, i], gains[4, i]
+        )
+
+
+@_inline
+def _ndo_joint(qd, u, z, qd_prev, alpha, c_prev, c_now, c_u, ld):
+    """One joint of the first-order NDO step (observers.py): returns (z⁺, d̂⁺)."""
+    z_new = z * alpha + c_prev * qd_prev + c_now * qd + c_u * u
+    return z_new, ld * qd + z_new
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_M}, {_V}, {_V})")
+def ndo_update(qd, u, z, qd_prev, gains, z_out, d_out):
+    """NDO step for every joint: z⁺ = ((α z + c_prev q̇_prev) + c_now q̇) + c_u u, d̂ = Ld q̇ + z⁺;
+    gains rows NDO_ROWS."""
+    for i in range(qd.shape[0]):
+        z_out[i], d_out[i] = _ndo_joint(
+            qd[i], u[i], z[i], qd_prev[i], gains[0, i], gains[1, i], gains[2, i], gains[3, i], gains[4, i]
+        )
+
+
+@_inline
+def _feedback_joint(q, qd, q_d, qd_d, qdd_d, d_hat, kq, kv):
+    """a = ((kq (q_d − q) + kv (q̇_d − q̇)) + q̈_d) − d̂ [rad/s²] (eqs. 21, 23)."""
+    return (q_d - q) * kq + (qd_d - qd) * kv + qdd_d - d_hat
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V})")
+def feedback_accel(q, qd, q_d, qd_d, qdd_d, d_hat, kq, kv, a_out):
+    """The feedback acceleration per joint into ``a_out`` (before the observers are warm)."""
+    for i in range(q.shape[0]):
+        a_out[i] = _feedback_joint(q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], kq[i], kv[i])
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M})")
+def stdo_feedback(q, qd, q_d, qd_d, qdd_d, command, w_hat, d_hat, gains):
+    """PPC+STDO's step before pinocchio, in place: the observer's update (ŵ, d̂) with the command
+    of step k − delay, then this step's acceleration command with the new d̂ written over it.
+    ``gains`` rows STDO_ROWS + (kq, kv)."""
+    for i in range(q.shape[0]):
+        w_hat[i], d_hat[i] = _stdo_joint(
+            qd[i],
+            command[i],
+            w_hat[i],
+            d_hat[i],
+            gains[0, i],
+            gains[1, i],
+            gains[2, i],
+            gains[3, i],
+            gains[4, i],
+        )
+        command[i] = _feedback_joint(
+            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
+        )
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M})")
+def ndo_feedback(q, qd, q_d, qd_d, qdd_d, command, z, qd_prev, d_hat, gains):
+    """IDC+NDO's step before pinocchio, in place: the NDO's update (z, q̇_prev, d̂) with the command
+    of step k − delay, then this step's acceleration command written over it. ``gains`` rows
+    NDO_ROWS + (kp, kd)."""
+    for i in range(q.shape[0]):
+        z[i], d_hat[i] = _ndo_joint(
+            qd[i],
+            command[i],
+            z[i],
+            qd_prev[i],
+            gains[0, i],
+            gains[1, i],
+            gains[2, i],
+            gains[3, i],
+            gains[4, i],
+        )
+        qd_prev[i] = qd[i]
+        command[i] = _feedback_joint(
+            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
+        )
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M})")
+def pid_feedback(q, qd, q_d, qd_d, qdd_d, integral, a_out, gains):
+    """IDC's acceleration command (eq. 22) with its backward-Euler integral, in place:
+    I += h e; a = ((kp e + ki I) + kd ė) + q̈_d; ``gains`` rows (h, kp, ki, kd)."""
+    for i in range(q.shape[0]):
+        e = q_d[i] - q[i]
+        integral[i] = gains[0, i] * e + integral[i]
+        a_out[i] = gains[1, i] * e + gains[2, i] * integral[i] + (qd_d[i] - qd[i]) * gains[3, i] + qdd_d[i]
+
+
+@_inline
+def _sign(qd, inv_v):
+    """sign(q̇) of the friction model: tanh(q̇/v) when smoothed (inv_v = 1/v > 0), else exact."""
+    return np.tanh(qd * inv_v) if inv_v else np.sign(qd)
+
+
+@_inline
+def _friction_joint(qd, inv_v, fv1, fv2, fc, fo):
+    """f = ((q̇² fv2 + fc) s + fv1 q̇) + fo, s = sign(q̇) or its tanh (friction.py, eq. 4)."""
+    return ((qd * qd * fv2 + fc) * _sign(qd, inv_v) + fv1 * qd) + fo
+
+
+@_kernel(f"void({_V}, float64, {_V})")
+def friction_sign(qd, inv_v, out):
+    """The friction model's sign term per element into ``out``."""
+    for i in range(qd.shape[0]):
+        out[i] = _sign(qd[i], inv_v)
+
+
+@_kernel(f"void({_V}, float64, {_M}, {_V})")
+def friction_torque(qd, inv_v, friction, out):
+    """f(q̇) per joint into ``out``; ``friction`` rows (fv1, fv2, fc, fo)."""
+    for i in range(qd.shape[0]):
+        out[i] = _friction_joint(qd[i], inv_v, friction[0, i], friction[1, i], friction[2, i], friction[3, i])
+
+
+@_kernel(f"void({_M}, {_V}, {_V}, {_V}, float64, {_M}, {_V})")
+def nominal_torque(m, a, n_hat, qd, inv_v, friction, tau):
+    """τ = M a + n̂ into ``tau``, with n̂ += f(q̇) first (n̂ is rnea's C q̇ + G, completed in place)
+    and M made symmetric first (its strict lower triangle copied from the upper one, which CRBA
+    fills). M a is summed in joint order, which rounds differently from BLAS's dgemv."""
+    n = a.shape[0]
+    for i in range(n):
+        n_hat[i] += _friction_joint(
+            qd[i], inv_v, friction[0, i], friction[1, i], friction[2, i], friction[3, i]
+        )
+        for j in range(i):
+            m[i, j] = m[j, i]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += m[i, j] * a[j]
+        tau[i] = acc + n_hat[i]
+
+
+@_kernel(f"boolean({_M}, {_V}, {_V}, {_M}, {_V})")
+def solve_spd(m, tau, n_hat, work, a_out):
+    """a = M⁻¹ (τ − n̂) for a symmetric positive definite M, by Cholesky (M = L Lᵀ, L into
+    ``work``'s lower triangle) and two triangular solves, in joint order. False if M is not
+    positive definite (a pivot ≤ 0 or not finite): ``a_out`` is then not the solution."""
+    n = a_out.shape[0]
+    for j in range(n):
+        pivot = m[j, j]
+        for k in range(j):
+            pivot -= work[j, k] * work[j, k]
+        if not pivot > 0.0:
+            return False
+        ljj = np.sqrt(pivot)
+        work[j, j] = ljj
+        for i in range(j + 1, n):
+            acc = m[i, j]
+            for k in range(j):
+                acc -= work[i, k] * work[j, k]
+            work[i, j] = acc / ljj
+    for i in range(n):  # L y = τ − n̂
+        acc = tau[i] - n_hat[i]
+        for k in range(i):
+            acc -= work[i, k] * a_out[k]
+        a_out[i] = acc / work[i, i]
+    for i in range(n - 1, -1, -1):  # Lᵀ a = y
+        acc = a_out[i]
+        for k in range(i + 1, n):
+            acc -= work[k, i] * a_out[k]
+        a_out[i] = acc / work[i, i]
+    return True
