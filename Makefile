@@ -13,6 +13,7 @@ $(BIN)/hil: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -c "import controller.kernels, drive_emulator.emulator, transport.scaling"  # compile the kernels once
 	touch $(BIN)/hil
 
 # The paper's order: identify the arm first (rewrites the shipped model file), then compare.
