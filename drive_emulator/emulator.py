@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from drive_emulator import kernels
 from drive_emulator.config import EmulatorConfig
 from drive_emulator.drive import (
     ERROR_COMMUNICATION,
@@ -72,16 +73,34 @@ class DriveEmulator:
             initial_q=initial_q,
         )
         n = self.n_drives
-        self.fv1, self.fv2 = config.array("fv1"), config.array("fv2")
-        self.fc, self.fo = config.array("fc"), config.array("fo")
-        self.stribeck_velocity = config.array("stribeck_velocity_rad_s")
-        self.stiction_nm = config.array("stiction_nm")
-        self.stiction_velocity = config.array("stiction_velocity_rad_s")
-        self.load_friction = config.array("load_friction_coefficient")
-        self.ripple_nm = config.array("ripple_nm")
-        self.ripple_cycles = config.array("ripple_cycles_per_rev")
-        self.ripple_phase = config.array("ripple_phase_rad")
-        self.overspeed_rad_s = config.array("overspeed_factor") * config.array("velocity_limit_rad_s")
+        # The per-cycle numbers live in one float64 buffer (rows = quantities, kernels.py); the
+        # parameters below are views of its rows.
+        self._f = np.zeros((kernels.ROWS, n))
+        f = self._f
+        for row, key in (
+            (kernels.FV1, "fv1"),
+            (kernels.FV2, "fv2"),
+            (kernels.FC, "fc"),
+            (kernels.FO, "fo"),
+            (kernels.STRIBECK_VELOCITY, "stribeck_velocity_rad_s"),
+            (kernels.STICTION_VELOCITY, "stiction_velocity_rad_s"),
+            (kernels.STICTION_NM, "stiction_nm"),
+            (kernels.LOAD_FRICTION, "load_friction_coefficient"),
+            (kernels.RIPPLE_NM, "ripple_nm"),
+            (kernels.RIPPLE_CYCLES, "ripple_cycles_per_rev"),
+            (kernels.RIPPLE_PHASE, "ripple_phase_rad"),
+        ):
+            f[row] = config.array(key)
+        self.fv1, self.fv2, self.fc, self.fo = f[kernels.FV1], f[kernels.FV2], f[kernels.FC], f[kernels.FO]
+        self.stribeck_velocity = f[kernels.STRIBECK_VELOCITY]
+        self.stiction_nm = f[kernels.STICTION_NM]
+        self.stiction_velocity = f[kernels.STICTION_VELOCITY]
+        self.load_friction = f[kernels.LOAD_FRICTION]
+        self.ripple_nm = f[kernels.RIPPLE_NM]
+        self.ripple_cycles = f[kernels.RIPPLE_CYCLES]
+        self.ripple_phase = f[kernels.RIPPLE_PHASE]
+        self.overspeed_rad_s = f[kernels.OVERSPEED_RAD_S]
+        self.overspeed_rad_s[:] = config.array("overspeed_factor") * config.array("velocity_limit_rad_s")
         # Brake: holds up to twice the drive's max torque; quick stop: velocity loop with a gain of
         # one rated output torque per rad/s, bounded by the max torque.
         self.brake_torque_nm = 2.0 * self.scaling.max_torque_nm
@@ -96,20 +115,21 @@ class DriveEmulator:
         self.tx = pdo.tx_image(n)
         # Outputs arrive as the drive sees them; `delay` extra cycles pass before they act.
         delay = config.transport_delay_cycles
-        self._delay_line = np.zeros((delay + 1, n), dtype=np.int32)  # target + offset, per mille
+        self._i = np.zeros((kernels.DELAY_LINE + delay + 1, n), dtype=np.int32)  # 0x6072, delay line
         self._delay_head = 0
-        self.motor_torque_nm = np.zeros(n)  # joint side, after saturation (what the motor makes)
-        self.friction_torque_nm = np.zeros(n)
+        self.motor_torque_nm = f[kernels.MOTOR_TORQUE]  # joint side, after saturation (what the motor makes)
+        self.friction_torque_nm = f[kernels.FRICTION]
         self._add_process_objects()
-        self.counts_per_rad = self.scaling.counts_per_rad
-        self.scaling_nm_per_permille = self.scaling.nm_per_permille
+        self.counts_per_rad = f[kernels.COUNTS_PER_RAD]
+        self.counts_per_rad[:] = self.scaling.counts_per_rad
+        self.scaling_nm_per_permille = f[kernels.NM_PER_PERMILLE]
+        self.scaling_nm_per_permille[:] = self.scaling.nm_per_permille
         self.max_torque_nm = self.scaling.max_torque_nm
         self._stop_cycles = np.zeros(n, dtype=np.int64)
         self._stop_limit = int(round(QUICK_STOP_TIMEOUT_S / config.period_s))
         self._last_command_bytes = b""
         self._prepare_cycle_buffers()
-        self._encoder_glitch = False
-        self._encoder_offset_counts = np.zeros(n)  # injected encoder glitch (faults.py), 0 otherwise
+        self._encoder_offset_counts = f[kernels.ENCODER_OFFSET]  # injected glitch (faults.py), else 0
         self._rated_max_torque_permille = [d.max_torque_permille for d in self.drives]
         for drive in self.drives:
             drive.on_change = self._drive_state_changed
@@ -117,49 +137,35 @@ class DriveEmulator:
         self._sample()
 
     def _prepare_cycle_buffers(self) -> None:
-        """Preallocated arrays and views for step() and _sample(): the per-cycle arithmetic runs
-        on them with out= (no temporaries, no structured-field lookups), element by element the
-        same operations in the same order as the plain expressions in the comments, so the same
-        bits come out."""
-        n = self.n_drives
-        self._rx_target = self.rx["target_torque"]
-        self._rx_offset = self.rx["torque_offset"]
+        """Views of the buffers the kernels fill, and the measurement noise's layout."""
+        f = self._f
+        self._enabled = f[kernels.ENABLED]
+        self._released = f[kernels.RELEASED]
+        self._limit_permille = self._i[kernels.LIMIT_PERMILLE]
         self._rx_controlword = self.rx["controlword"]
         self._rx_mode = self.rx["mode"]
-        self._tx_position = self.tx["position"]
-        self._tx_velocity = self.tx["velocity"]
-        self._tx_torque = self.tx["torque_actual"]
-        self._permille = np.empty(n, dtype=np.int32)
-        self._velocity_scales = np.stack([self.stribeck_velocity, self.stiction_velocity])
-        self._scaled_qd = np.empty((2, n))  # q̇/v_stribeck, q̇/v_stiction
-        self._fv2_fc = np.stack([self.fv2, self.fc])
-        self._sign_terms = np.empty((2, n))  # fv2·s, fc·s
-        self._tmp = np.empty(n)
-        self._tmp2 = np.empty(n)
-        self._sign = np.empty(n)
-        self._raw = np.empty((3, n))  # position counts, velocity counts, torque per mille (float)
-        self._raw_saturated = self._raw[1:]
-        self._saturation_low = np.array([[-(2.0**31)] * n, [-32768.0] * n])
-        self._saturation_high = np.array([[2.0**31 - 1] * n, [32767.0] * n])
-        self._position_counts = np.empty(n, dtype=np.int64)
+        self._tanh_arg, self._tanh = f[kernels.TANH_ARG], f[kernels.TANH]
+        self._exp, self._sin = f[kernels.EXP], f[kernels.SIN]
         # Measurement noise drawn in one call: the generator's stream is the same as three calls
-        # normal(0, std, n) in the order position, velocity, torque (each is 0 + std·z).
+        # normal(0, std, n) in the order position, velocity, torque (each is 0 + std·z). The draws
+        # fill one NOISE row per noisy measurement; `sample` adds std·z to each.
         noise = self.noise
+        n = self.n_drives
         stds = []
-        rows = []
+        self._sample_flags = 0
         if noise.position_counts_std:
             stds.append(np.full(n, float(noise.position_counts_std)))
-            rows.append(0)
+            self._sample_flags |= kernels.NOISE_POSITION
         if noise.velocity_rad_s_std:
             stds.append(noise.velocity_rad_s_std * self.counts_per_rad)
-            rows.append(1)
+            self._sample_flags |= kernels.NOISE_VELOCITY
         if noise.torque_permille_std:
             stds.append(np.full(n, float(noise.torque_permille_std)))
-            rows.append(2)
-        self._noise_std = np.stack(stds) if stds else None
-        self._noise = np.empty((len(rows), n))
-        self._noise_rows = rows
-        self._noise_contiguous = rows == list(range(rows[0], rows[0] + len(rows))) if rows else False
+            self._sample_flags |= kernels.NOISE_TORQUE
+        self._noise = None
+        if stds:
+            f[kernels.NOISE_STD : kernels.NOISE_STD + len(stds)] = stds
+            self._noise = f[kernels.NOISE : kernels.NOISE + len(stds)].reshape(-1)  # a view (contiguous)
 
     # -- object dictionary -----------------------------------------------------------------------
     def object_dictionary(self, drive: int) -> ObjectDictionary:
@@ -234,20 +240,18 @@ class DriveEmulator:
             self._last_command_bytes = command_bytes
             self._drive_state_changed()
 
-        # Transport delay: write this cycle's command, read the one from `delay` cycles ago.
-        line = self._delay_line
-        np.add(self._rx_target, self._rx_offset, out=line[self._delay_head], dtype=np.int32)
-        self._delay_head = (self._delay_head + 1) % len(line)
-        # permille = min(max(delayed, −limit), limit); torque = permille · N·m/‰ · enabled
-        permille = np.maximum(line[self._delay_head], self._neg_limit_permille, out=self._permille)
-        np.minimum(permille, self._limit_permille, out=permille)
-        torque = np.multiply(permille, self.scaling_nm_per_permille)
-        torque *= self._enabled
-
-        qd = self.plant.motor_qd  # what the drive's own (motor) encoder sees; the link's if rigid
-        if self._stopping.any():
+        # Transport delay (the command received now acts `delay` cycles later), saturation at 0x6072,
+        # enable; and the arguments of the friction's transcendentals (kernels.command).
+        plant = self.plant
+        motor = (
+            plant.motor_state
+        )  # rows q, q̇ as the drive's own (motor) encoder sees them; the link's if rigid
+        self._delay_head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
+        torque = self.motor_torque_nm
+        if self._any_stopping:
+            qd = plant.motor_qd
             ramp = np.clip(-self.quick_stop_gain_nms * qd, -self.max_torque_nm, self.max_torque_nm)
-            torque = np.where(self._stopping, ramp, torque)
+            torque[:] = np.where(self._stopping, ramp, torque)
             self._stop_cycles = np.where(self._stopping, self._stop_cycles + 1, 0)
             # Standstill, or the ramp's time is up (a joint under load may creep below the
             # threshold only slowly with a pure velocity loop): the brake takes over.
@@ -255,94 +259,44 @@ class DriveEmulator:
             for j in np.flatnonzero(done):
                 self.drives[j].quick_stop_completed()
                 self._drive_state_changed()
-        self.motor_torque_nm = torque
 
-        # sign = tanh(q̇/v_s); b = q̇/v_stiction (one division for both)
-        scaled = np.divide(qd, self._velocity_scales, out=self._scaled_qd)
-        sign = np.tanh(scaled[0], out=self._sign)
-        breakaway = scaled[1]
-        # friction = fv1·q̇ + fv2·s·q̇·q̇ + fc·s + fo
-        terms = np.multiply(self._fv2_fc, sign, out=self._sign_terms)  # fv2·s, fc·s
-        tmp, tmp2 = self._tmp, self._tmp2
-        friction = np.multiply(self.fv1, qd)
-        viscous2 = terms[0]
-        viscous2 *= qd
-        viscous2 *= qd
-        friction += viscous2
-        friction += terms[1]
-        friction += self.fo
-        # friction += (stiction·exp(−b·b) + μ·|τ_motor|)·s
-        np.negative(breakaway, out=tmp)
-        tmp *= breakaway
-        np.exp(tmp, out=tmp)
-        tmp *= self.stiction_nm
-        np.abs(torque, out=tmp2)
-        tmp2 *= self.load_friction
-        tmp += tmp2
-        tmp *= sign
-        friction += tmp
-        # friction += ripple·sin(k·q + φ)
-        np.multiply(self.ripple_cycles, self.plant.motor_q, out=tmp)
-        tmp += self.ripple_phase
-        np.sin(tmp, out=tmp)
-        tmp *= self.ripple_nm
-        friction += tmp
-        friction *= self._released  # a braked joint does not slide
-        self.friction_torque_nm = friction
-        self.plant.step(torque, friction)  # friction acts on the motor side (the joint, if rigid)
+        # Friction (kernels.friction); numpy computes s = tanh(q̇/v_s), exp(−b·b), sin(k·q + φ)
+        # (its SIMD functions, whose last bits libm's would not reproduce).
+        np.tanh(self._tanh_arg, out=self._tanh)
+        np.exp(self._exp, out=self._exp)
+        np.sin(self._sin, out=self._sin)
+        kernels.friction(self._f, motor)
+        plant.step(torque, self.friction_torque_nm)  # friction acts on the motor side (the joint, if rigid)
         self.cycle += 1
         self.time_s = self.cycle * self.period_s
-
-        np.abs(self.plant.motor_qd, out=tmp)
-        if (tmp > self.overspeed_rad_s).any():
-            for j in np.flatnonzero(tmp > self.overspeed_rad_s):
-                self.drives[j].fault(ERROR_OVERSPEED)
-            self._drive_state_changed()
-        self._sample()
+        self._sample(overspeed_check=True)
 
     def _drive_state_changed(self) -> None:
         """Refresh what the cyclic path reads from the drive objects (enable masks, statuswords)."""
         drives = self.drives
-        self._enabled = np.array([d.torque_enabled for d in drives], dtype=float)
+        self._enabled[:] = [d.torque_enabled for d in drives]
         self._stopping = np.array([d.stopping for d in drives], dtype=bool)
-        self._released = np.maximum(self._enabled, self._stopping)
-        self._limit_permille = np.array([d.max_torque_permille for d in drives], dtype=np.int32)
-        self._neg_limit_permille = -self._limit_permille
+        self._any_stopping = bool(self._stopping.any())
+        np.maximum(self._enabled, self._stopping, out=self._released)
+        self._limit_permille[:] = [d.max_torque_permille for d in drives]
         self._busy = any(d.state == cia402.State.FAULT_REACTION_ACTIVE for d in drives)
         self.plant.set_brakes(self._released == 0.0, self.brake_torque_nm)
         self.tx["statusword"] = [d.statusword for d in drives]
         self.tx["mode_display"] = [d.mode_display for d in drives]
         self.tx["error_code"] = [d.error_code for d in drives]
 
-    def _sample(self) -> None:
-        raw = self._raw
-        # counts = q·cpr (motor encoder, divided by the gear), velocity = q̇·cpr,
-        # torque = τ_actual / (N·m/‰), each + noise
+    def _sample(self, overspeed_check: bool = False) -> None:
+        """Position, velocity and torque actual into the TxPDO (kernels.sample); after a step, the
+        drives whose motor turns faster than their overspeed limit fault."""
         plant = self.plant
-        np.multiply(plant.motor_q, self.counts_per_rad, out=raw[0])
-        if self._encoder_glitch:
-            raw[0] += self._encoder_offset_counts
-        np.multiply(plant.motor_qd, self.counts_per_rad, out=raw[1])
-        np.divide(plant.torque_actual_nm(self.motor_torque_nm), self.scaling_nm_per_permille, out=raw[2])
-        if self._noise_std is not None:
-            noise = self.rng.standard_normal(out=self._noise.reshape(-1)).reshape(self._noise.shape)
-            noise *= self._noise_std
-            if self._noise_contiguous:
-                first = self._noise_rows[0]
-                raw[first : first + len(self._noise_rows)] += noise
-            else:
-                for row, values in zip(self._noise_rows, noise):
-                    raw[row] += values
-        np.rint(raw, out=raw)
-        # Position wraps like a 32-bit encoder counter (int64 → int32 keeps the low 32 bits);
-        # velocity and torque saturate at their types' ranges.
-        np.copyto(self._position_counts, raw[0], casting="unsafe")
-        np.copyto(self._tx_position, self._position_counts, casting="unsafe")
-        saturated = self._raw_saturated
-        np.maximum(saturated, self._saturation_low, out=saturated)
-        np.minimum(saturated, self._saturation_high, out=saturated)
-        np.copyto(self._tx_velocity, saturated[0], casting="unsafe")
-        np.copyto(self._tx_torque, saturated[1], casting="unsafe")
+        if self._noise is not None:
+            self.rng.standard_normal(out=self._noise)
+        torque_actual = plant.torque_actual_nm(self.motor_torque_nm)
+        over = kernels.sample(self.tx, self._f, plant.motor_state, torque_actual, self._sample_flags)
+        if over and overspeed_check:
+            for j in np.flatnonzero(self._f[kernels.OVERSPEED]):
+                self.drives[j].fault(ERROR_OVERSPEED)
+            self._drive_state_changed()
 
     # -- events ----------------------------------------------------------------------------------
     def communication_lost(self) -> None:
@@ -351,7 +305,7 @@ class DriveEmulator:
         for drive in self.drives:
             drive.fault(ERROR_COMMUNICATION)
         self.rx[:] = np.zeros(1, dtype=pdo.RXPDO)  # outputs are invalid until the master writes again
-        self.motor_torque_nm = np.zeros(self.n_drives)
+        self.motor_torque_nm[:] = 0.0
         self._drive_state_changed()  # the fault reaction engages the brakes now, not next step
 
     # -- injected faults (drive_emulator/faults.py decides what and when) ---------------------------
@@ -367,7 +321,10 @@ class DriveEmulator:
 
     def inject_encoder_offset(self, drive: int, counts: int) -> None:
         self._encoder_offset_counts[drive] = counts
-        self._encoder_glitch = bool(self._encoder_offset_counts.any())
+        if self._encoder_offset_counts.any():
+            self._sample_flags |= kernels.ENCODER_GLITCH
+        else:
+            self._sample_flags &= ~kernels.ENCODER_GLITCH
         self._sample()
 
     def inject_torque_limit(self, drive: int, permille: int | None) -> None:

@@ -146,8 +146,8 @@ class FlexibleJoints:
         )
         self.v_speed = np.where(limited, p.motor_torque_constant_nm_a * p.gear_ratio, 0.0)
         self.v_bus = np.where(limited, p.bus_voltage_v, np.inf)
-        self.theta = np.zeros(n)  # motor angle / N, rad
-        self.omega = np.zeros(n)
+        self.state = np.zeros((2, n))  # rows θ (motor angle / N, rad), ω; updated in place
+        self.theta, self.omega = self.state
         self.phi = np.zeros(n)  # gear deflection at the last sub-step (for the hysteresis element)
         self.tau_h = np.zeros(n)
         self.current_torque_nm = np.zeros(n)  # Kt_nominal · i, joint side: what the drive reports
@@ -163,8 +163,8 @@ class FlexibleJoints:
     def reset(self, q: np.ndarray, qd: np.ndarray, gear_torque_nm: np.ndarray) -> None:
         """Motors where the links are, the gear wound up to carry `gear_torque_nm` (static load)."""
         self.phi = self.spring.deflection(np.asarray(gear_torque_nm, float))
-        self.theta = np.asarray(q, float) + self.phi
-        self.omega = np.array(qd, dtype=float)
+        np.add(np.asarray(q, float), self.phi, out=self.theta)
+        self.omega[:] = qd
         self.tau_h = np.zeros_like(self.theta)
         self.current_torque_nm = np.zeros_like(self.theta)
         self.gear_torque_nm = self.spring.torque(self.phi)
@@ -203,6 +203,6 @@ class FlexibleJoints:
         if brake_nm is not None:  # the brake sits on the motor shaft: it stops the rotor within its torque
             need = -self.omega / self.h_over_inertia - net
             net = net + np.minimum(np.maximum(need, -brake_nm), brake_nm)
-        self.omega = self.omega + net * self.h_over_inertia
-        self.theta = self.theta + self.omega * self.h
+        np.add(self.omega, net * self.h_over_inertia, out=self.omega)
+        np.add(self.theta, self.omega * self.h, out=self.theta)
         return gear

@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 import pybullet as p
 
+from drive_emulator import kernels
 from drive_emulator.joint import FlexibleJointParameters, FlexibleJoints, substeps_for
 from hilbase.urdf import movable_joints, sanitized_urdf
 
@@ -77,6 +78,14 @@ class Plant:
             if config.armature_kgm2 is None
             else np.asarray(config.armature_kgm2, dtype=float)
         )
+        self._has_armature = bool(self.armature.any())
+        # Rigid joints: PyBullet's torque, the armature, the brake mask as rows (kernels.rigid_torque).
+        self._rigid = np.zeros((kernels.PLANT_ROWS, self.n))
+        self._rigid[kernels.ARMATURE] = self.armature
+        self._tau = self._rigid[kernels.TAU]
+        self._no_qdd = np.zeros(self.n)  # the kernel's q̈ without armature (unused)
+        self._state = np.zeros((2, self.n))  # rows q, q̇ (what read_state writes)
+        self._q, self._qd = self._state
         self.client = p.connect(p.DIRECT)
         self._urdf_file = None
         self.joints = None if config.flexible is None else FlexibleJoints(config.flexible)
@@ -189,6 +198,8 @@ class Plant:
             )
         self._brake_force = np.zeros(self.n)
         self._braked = np.zeros(self.n, dtype=bool)
+        self._rigid[kernels.BRAKED] = 0.0
+        self._any_braked = False
         # Default velocity motors off: the drives decide the torque.
         p.setJointMotorControlArray(
             self.body,
@@ -217,8 +228,8 @@ class Plant:
         if self.joints is None:
             self.model.armature[:] = self.armature
         self.data = self.model.createData()
-        self._q = np.array(q, dtype=float)
-        self._qd = np.array(qd, dtype=float)
+        self._q[:] = q
+        self._qd[:] = qd
         if self.joints is not None:
             self._choose_substeps()
 
@@ -258,15 +269,20 @@ class Plant:
     def motor_qd(self) -> np.ndarray:
         return self._qd if self.joints is None else self.joints.omega
 
+    @property
+    def motor_state(self) -> np.ndarray:
+        """Rows motor_q, motor_qd of one (2, n) array (the kernels take it whole)."""
+        return self._state if self.joints is None else self.joints.state
+
     def torque_actual_nm(self, commanded_nm: np.ndarray) -> np.ndarray:
         """The torque the drive believes it makes (0x6077): the command if rigid, else Kt_nominal·i."""
         return commanded_nm if self.joints is None else self.joints.current_torque_nm
 
     def read_state(self) -> None:
         states = p.getJointStates(self.body, self.joint_indices, physicsClientId=self.client)
-        for j, state in enumerate(states):
-            self._q[j] = state[0]
-            self._qd[j] = state[1]
+        q, qd, _, _ = zip(*states)  # (position, velocity, reaction forces, applied torque) per joint
+        self._q[:] = q
+        self._qd[:] = qd
 
     @property
     def braked(self) -> np.ndarray:
@@ -289,6 +305,8 @@ class Plant:
         if not force and np.array_equal(braked, self._braked):
             return
         self._braked = braked.copy()
+        self._any_braked = bool(braked.any())
+        self._rigid[kernels.BRAKED] = braked
         if self.joints is not None:  # the brake sits on the motor shaft (joint.py)
             self._brake_force = np.asarray(holding_torque_nm, float) * np.ones(self.n)
             return
@@ -313,14 +331,14 @@ class Plant:
         if self.joints is not None:
             self._step_flexible(np.asarray(joint_torque_nm, float), np.asarray(friction_nm, float))
             return
-        tau = np.asarray(joint_torque_nm, dtype=float)
-        if friction_nm is not None:
-            tau = tau - friction_nm
-        if self.armature.any():
-            qdd = pin.aba(self.model, self.data, self._q, self._qd, tau)
-            tau = tau - self.armature * qdd
-        if self._braked.any():
-            tau = np.where(self._braked, 0.0, tau)
+        tau = self._tau
+        if friction_nm is None:
+            tau[:] = joint_torque_nm
+        else:
+            np.subtract(joint_torque_nm, friction_nm, out=tau)
+        # τ − Ia∘q̈ with q̈ = ABA_Ia(q, q̇, τ) (module docstring); 0 on braked joints
+        qdd = pin.aba(self.model, self.data, self._q, self._qd, tau) if self._has_armature else self._no_qdd
+        kernels.rigid_torque(self._rigid, qdd, self._has_armature)
         p.setJointMotorControlArray(
             self.body, self.joint_indices, p.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=self.client
         )

@@ -1,0 +1,139 @@
+"""The drive emulator's per-cycle arithmetic, compiled (numba): a few loops over the joints instead of
+some forty numpy calls on 6-element arrays, each of which costs more in dispatch than in arithmetic.
+
+Bit for bit what the plain numpy expressions give: every kernel does, per element, the same IEEE
+operations in the same order (+ − × ÷, min/max, |x|, rint half to even, casts), and fastmath is off
+(no reassociation, no fused multiply-add). Transcendentals are not computed here: numpy's tanh, exp
+and sin (SIMD) differ from libm's in the last bit for some inputs, so the emulator calls numpy
+between the kernels — `command` writes their arguments, `friction` reads their values.
+
+The state is packed in a few preallocated 2-D float64 buffers, rows = quantities, columns = joints
+(the row numbers below), because a call's dispatch cost grows with the number of array arguments.
+Signatures are explicit, so the kernels compile (or load from the on-disk cache) at import.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba import boolean, float64, int32, int64, void
+
+from transport import pdo
+
+# -- rows of the emulator's float64 buffer (DriveEmulator._f) ----------------------------------------
+# parameters (set at start; the enable rows and the encoder offset when a drive or a fault changes them)
+FV1, FV2, FC, FO = 0, 1, 2, 3  # the paper's friction model (4)
+STRIBECK_VELOCITY, STICTION_VELOCITY, STICTION_NM, LOAD_FRICTION = 4, 5, 6, 7
+RIPPLE_NM, RIPPLE_CYCLES, RIPPLE_PHASE = 8, 9, 10
+NM_PER_PERMILLE, COUNTS_PER_RAD, OVERSPEED_RAD_S = 11, 12, 13
+ENABLED, RELEASED = 14, 15  # 1.0 / 0.0 per drive: torque applied; brake released (enabled or stopping)
+ENCODER_OFFSET = 16  # injected encoder glitch, counts
+NOISE_STD = 17  # 3 rows: the std of each noisy measurement, in the order position, velocity, torque
+# per cycle
+MOTOR_TORQUE = 20  # after saturation and enable (what the motor makes)
+FRICTION = 21
+TANH_ARG, TANH = 22, 23  # q̇/v_stribeck → s = tanh(q̇/v_stribeck)
+EXP = 24  # −b·b with b = q̇/v_stiction, then exp of it (in place)
+SIN = 25  # k·q + φ, then sin of it (in place)
+NOISE = 26  # 3 rows: standard normal draws, one row per noisy measurement
+OVERSPEED = 29  # 1.0 where |q̇_motor| > the overspeed limit
+ROWS = 30
+
+# -- rows of the emulator's int32 buffer (DriveEmulator._i) -----------------------------------------
+LIMIT_PERMILLE = 0  # 0x6072 per drive
+DELAY_LINE = 1  # delay + 1 rows: target + offset per mille, a ring (the head is passed in)
+
+# -- bits of `sample`'s flags -----------------------------------------------------------------------
+NOISE_POSITION, NOISE_VELOCITY, NOISE_TORQUE, ENCODER_GLITCH = 1, 2, 4, 8
+
+# -- rows of the rigid plant's float64 buffer (Plant._rigid) -----------------------------------------
+TAU, ARMATURE, BRAKED = 0, 1, 2  # torque for PyBullet; Ia per joint; 1.0 where the brake holds
+PLANT_ROWS = 3
+
+_RX = numba.typeof(pdo.rx_image(1))
+_TX = numba.typeof(pdo.tx_image(1))
+_OPTIONS = {"cache": True, "nogil": True, "fastmath": False}
+
+
+@numba.njit(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]), **_OPTIONS)
+def command(rx, ints, head, f, motor):
+    """This cycle's command into the delay line, the one from `delay` cycles ago out: the motor
+    torque, and the transcendentals' arguments from the motor state (rows q, q̇). Returns the new head."""
+    depth = ints.shape[0] - DELAY_LINE
+    write = DELAY_LINE + head
+    head = (head + 1) % depth
+    read = DELAY_LINE + head
+    for j in range(f.shape[1]):
+        ints[write, j] = np.int32(rx[j].target_torque) + np.int32(rx[j].torque_offset)
+        # permille = min(max(delayed, −limit), limit); torque = permille · N·m/‰ · enabled
+        limit = ints[LIMIT_PERMILLE, j]
+        permille = np.minimum(np.maximum(ints[read, j], -limit), limit)
+        f[MOTOR_TORQUE, j] = (np.float64(permille) * f[NM_PER_PERMILLE, j]) * f[ENABLED, j]
+        qd = motor[1, j]
+        f[TANH_ARG, j] = qd / f[STRIBECK_VELOCITY, j]
+        b = qd / f[STICTION_VELOCITY, j]
+        f[EXP, j] = (-b) * b
+        f[SIN, j] = f[RIPPLE_CYCLES, j] * motor[0, j] + f[RIPPLE_PHASE, j]
+    return head
+
+
+@numba.njit(void(float64[:, ::1], float64[:, ::1]), **_OPTIONS)
+def friction(f, motor):
+    """friction = (fv1·q̇ + fv2·s·q̇·q̇ + fc·s + fo + (stiction·exp(−b·b) + μ·|τ_motor|)·s
+    + ripple·sin(k·q + φ)) · released, summed left to right; TANH, EXP, SIN hold the numpy values."""
+    for j in range(f.shape[1]):
+        qd = motor[1, j]
+        s = f[TANH, j]
+        total = f[FV1, j] * qd
+        total = total + ((f[FV2, j] * s) * qd) * qd
+        total = total + f[FC, j] * s
+        total = total + f[FO, j]
+        load = f[EXP, j] * f[STICTION_NM, j] + abs(f[MOTOR_TORQUE, j]) * f[LOAD_FRICTION, j]
+        total = total + load * s
+        total = total + f[SIN, j] * f[RIPPLE_NM, j]
+        f[FRICTION, j] = total * f[RELEASED, j]  # a braked joint does not slide
+
+
+@numba.njit(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], int64), **_OPTIONS)
+def sample(tx, f, motor, torque_actual_nm, flags):
+    """Position, velocity and torque actual into the TxPDO: counts = q·cpr (+ glitch), velocity =
+    q̇·cpr, torque = τ_actual / (N·m/‰), each + std·z where noisy, rounded half to even; position
+    wraps as a 32-bit counter, velocity and torque saturate at their types' ranges. Also the drive's
+    overspeed monitor: marks the OVERSPEED row, returns how many drives are over their limit."""
+    over = 0
+    for j in range(f.shape[1]):
+        position = motor[0, j] * f[COUNTS_PER_RAD, j]
+        if flags & ENCODER_GLITCH:
+            position = position + f[ENCODER_OFFSET, j]
+        velocity = motor[1, j] * f[COUNTS_PER_RAD, j]
+        torque = torque_actual_nm[j] / f[NM_PER_PERMILLE, j]
+        row = NOISE  # the draws fill one row per noisy measurement, in this order
+        if flags & NOISE_POSITION:
+            position = position + f[row, j] * f[row - NOISE + NOISE_STD, j]
+            row += 1
+        if flags & NOISE_VELOCITY:
+            velocity = velocity + f[row, j] * f[row - NOISE + NOISE_STD, j]
+            row += 1
+        if flags & NOISE_TORQUE:
+            torque = torque + f[row, j] * f[row - NOISE + NOISE_STD, j]
+        tx[j].position = np.int32(np.int64(np.rint(position)))  # int64 → int32 keeps the low 32 bits
+        velocity = np.minimum(np.maximum(np.rint(velocity), -2147483648.0), 2147483647.0)
+        tx[j].velocity = np.int32(velocity)
+        torque = np.minimum(np.maximum(np.rint(torque), -32768.0), 32767.0)
+        tx[j].torque_actual = np.int16(torque)
+        fast = abs(motor[1, j]) > f[OVERSPEED_RAD_S, j]
+        f[OVERSPEED, j] = 1.0 if fast else 0.0
+        over += fast
+    return over
+
+
+@numba.njit(void(float64[:, ::1], float64[::1], boolean), **_OPTIONS)
+def rigid_torque(buf, qdd, armature):
+    """PyBullet's torque: τ − Ia∘q̈ (if `armature`), 0 on a braked joint (its brake motor holds it)."""
+    for j in range(buf.shape[1]):
+        tau = buf[TAU, j]
+        if armature:
+            tau = tau - buf[ARMATURE, j] * qdd[j]
+        if buf[BRAKED, j] != 0.0:
+            tau = 0.0
+        buf[TAU, j] = tau
