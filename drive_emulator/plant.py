@@ -280,9 +280,11 @@ class Plant:
 
     def read_state(self) -> None:
         states = p.getJointStates(self.body, self.joint_indices, physicsClientId=self.client)
-        q, qd, _, _ = zip(*states)  # (position, velocity, reaction forces, applied torque) per joint
-        self._q[:] = q
-        self._qd[:] = qd
+        # Element by element: measured faster for 6 joints than zip(*states) and slice assignments.
+        q, qd = self._q, self._qd
+        for j, state in enumerate(states):
+            q[j] = state[0]
+            qd[j] = state[1]
 
     @property
     def braked(self) -> np.ndarray:

@@ -1,0 +1,131 @@
+"""The compiled per-cycle arithmetic (drive_emulator/kernels.py) against the documented model written
+out here in plain numpy: the motor torque, the friction and the sampled TxPDO must be the same bits."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from drive_emulator.config import NoiseConfig, load_emulator_config
+from tests.conftest import ARM6_DRIVES
+from transport import cia402, pdo
+
+ARM6_FLEXIBLE = ARM6_DRIVES.parent / "drives_flexible.toml"
+NOISE = {
+    "none": NoiseConfig(seed=1),
+    "all": NoiseConfig(seed=5, position_counts_std=2.0, velocity_rad_s_std=0.001, torque_permille_std=2.0),
+    "position_and_torque": NoiseConfig(seed=7, position_counts_std=3.0, torque_permille_std=1.5),
+}
+
+
+class Oracle:
+    """emulator.py's model, numpy expression by expression (module docstring, steps 2-5)."""
+
+    def __init__(self, config, emulator):
+        self.e = emulator
+        self.delay = np.zeros((config.transport_delay_cycles + 1, emulator.n_drives), dtype=np.int64)
+        self.noise = config.noise
+        self.rng = np.random.default_rng(config.noise.seed)
+        self.draw()  # the emulator samples once at power-up
+
+    def draw(self) -> list[np.ndarray]:
+        n, noise = self.e.n_drives, self.noise
+        stds = [
+            (noise.position_counts_std, 0, float(noise.position_counts_std)),
+            (noise.velocity_rad_s_std, 1, noise.velocity_rad_s_std * self.e.scaling.counts_per_rad),
+            (noise.torque_permille_std, 2, float(noise.torque_permille_std)),
+        ]
+        stds = [(row, std) for on, row, std in stds if on]
+        out = [np.zeros(n) for _ in range(3)]
+        if stds:
+            z = self.rng.standard_normal(len(stds) * n).reshape(len(stds), n)
+            for (row, std), values in zip(stds, z):
+                out[row] = values * std
+        return out
+
+    def torque(self, rx, limit, enabled) -> np.ndarray:
+        """Delay line, saturation at 0x6072, enable."""
+        self.delay = np.roll(self.delay, -1, axis=0)
+        self.delay[-1] = rx["target_torque"].astype(np.int64) + rx["torque_offset"]
+        permille = np.clip(self.delay[0], -limit, limit)
+        return permille * self.e.scaling.nm_per_permille * enabled
+
+    def friction(self, q, qd, torque, released) -> np.ndarray:
+        e = self.e
+        s = np.tanh(qd / e.stribeck_velocity)
+        b = qd / e.stiction_velocity
+        friction = (
+            e.fv1 * qd
+            + e.fv2 * s * qd * qd
+            + e.fc * s
+            + e.fo
+            + (e.stiction_nm * np.exp(-b * b) + e.load_friction * np.abs(torque)) * s
+            + e.ripple_nm * np.sin(e.ripple_cycles * q + e.ripple_phase)
+        )
+        return friction * released
+
+    def tx(self, q, qd, torque_actual) -> dict:
+        scaling = self.e.scaling
+        noise = self.draw()
+        position = np.rint(q * scaling.counts_per_rad + noise[0])
+        velocity = np.rint(qd * scaling.counts_per_rad + noise[1])
+        torque = np.rint(torque_actual / scaling.nm_per_permille + noise[2])
+        return {
+            "position": ((position.astype(np.int64) + 2**31) % 2**32 - 2**31).astype(np.int32),
+            "velocity": np.clip(velocity, -(2**31), 2**31 - 1).astype(np.int32),
+            "torque_actual": np.clip(torque, -32768, 32767).astype(np.int16),
+        }
+
+
+def _session(n, cycles, seed):
+    """Enable, then torques up to beyond 0x6072 (saturation) and a 0x6072 lowered on drive 1."""
+    rng = np.random.default_rng(seed)
+    for k in range(cycles):
+        rx = pdo.rx_image(n)
+        rx["mode"] = cia402.MODE_CST
+        rx["controlword"] = 0x00 if k < 5 else 0x06 if k < 8 else 0x07 if k < 10 else 0x0F
+        rx["target_torque"] = rng.integers(-2600, 2600, n) if k % 50 < 5 else rng.integers(-150, 150, n)
+        rx["torque_offset"] = rng.integers(-30, 30, n)
+        yield k, rx
+
+
+@pytest.mark.parametrize("noise", list(NOISE))
+def test_rigid_cycle_matches_the_numpy_model(noise, make_emulator):
+    config = load_emulator_config(ARM6_DRIVES)
+    config.noise = dataclasses.replace(NOISE[noise])
+    config.transport_delay_cycles = 2
+    emulator = make_emulator(config)
+    _compare(config, emulator, cycles=300)
+
+
+def test_flexible_cycle_matches_the_numpy_model(make_emulator):
+    """Flexible joints: the drive sees the motor side, 0x6077 reports the current loop's torque."""
+    config = load_emulator_config(ARM6_FLEXIBLE)
+    emulator = make_emulator(config)
+    _compare(config, emulator, cycles=120)
+
+
+def _compare(config, emulator, cycles):
+    oracle = Oracle(config, emulator)
+    plant, n = emulator.plant, emulator.n_drives
+    moved = 0
+    for k, rx in _session(n, cycles, seed=11):
+        if k == 120:
+            emulator.object_dictionary(1).write(cia402.MAX_TORQUE, 0, 400)
+        q, qd = plant.motor_q.copy(), plant.motor_qd.copy()  # the state the step starts from
+        emulator.exchange(rx)
+        # the state machines ran first in the step (and nothing faults in this session)
+        enabled = np.array([d.torque_enabled for d in emulator.drives], dtype=float)
+        limit = np.array([d.max_torque_permille for d in emulator.drives])
+        torque = oracle.torque(rx, limit, enabled)
+        np.testing.assert_array_equal(emulator.motor_torque_nm, torque, err_msg=f"cycle {k}")
+        friction = oracle.friction(q, qd, torque, released=enabled)
+        np.testing.assert_array_equal(emulator.friction_torque_nm, friction, err_msg=f"cycle {k}")
+        expected = oracle.tx(plant.motor_q, plant.motor_qd, plant.torque_actual_nm(torque))
+        for field, values in expected.items():
+            np.testing.assert_array_equal(emulator.tx[field], values, err_msg=f"cycle {k} {field}")
+        moved += bool(np.any(qd != 0.0))
+    assert all(d.torque_enabled for d in emulator.drives)  # no quick stop, no fault in between
+    assert moved > cycles // 2  # the friction was compared with the joints moving
