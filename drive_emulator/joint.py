@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drive_emulator import kernels
+
 SUBSTEP_STABILITY_TARGET = 1.0  # |λ|·h per sub-step; symplectic Euler is stable below 2
 
 
@@ -82,14 +84,9 @@ class GearSpring:
         self.dk2, self.dk3 = self.k2 - self.k1, self.k3 - self.k2
 
     def torque(self, phi: np.ndarray) -> np.ndarray:
-        # K1·|φ| plus each later segment's change of slope beyond its knee: three slopes, two knees.
-        a = np.abs(phi)
-        t = (
-            self.k1 * a
-            + self.dk2 * np.maximum(a - self.phi1, 0.0)
-            + self.dk3 * np.maximum(a - self.phi2, 0.0)
-        )
-        return np.copysign(t, phi)
+        # K1·|φ| plus each later segment's change of slope beyond its knee: three slopes, two knees
+        # (kernels.py: the sub-step kernel uses the same function).
+        return kernels.spring_torque(phi, self.k1, self.dk2, self.dk3, self.phi1, self.phi2)
 
     def deflection(self, torque_nm: np.ndarray) -> np.ndarray:
         t = np.abs(torque_nm)
@@ -123,51 +120,78 @@ def substeps_for(
 
 
 class FlexibleJoints:
-    """Motor-side state, gear and current loop of every joint; one sub-step at a time."""
+    """Motor-side state, gear and current loop of every joint; one sub-step at a time (the arithmetic
+    in kernels.flexible_substep, on one buffer whose rows are the attributes below)."""
 
     def __init__(self, p: FlexibleJointParameters):
         self.p = p
         n = len(p.motor_inertia_kgm2)
         self.spring = GearSpring(p)
+        self.buffer = np.zeros((kernels.J_ROWS, n))
+        b = self.buffer
+        b[kernels.J_K1], b[kernels.J_DK2], b[kernels.J_DK3] = self.spring.k1, self.spring.dk2, self.spring.dk3
+        b[kernels.J_PHI1], b[kernels.J_PHI2] = self.spring.phi1, self.spring.phi2
         self.inertia = np.asarray(p.motor_inertia_kgm2, float)
-        self.damping = p.damping_nms_rad
-        self.sigma = p.hysteresis_stiffness_nm_rad
-        self.hysteresis_max_nm = 0.5 * p.k1_nm_rad * p.hysteresis_rad
-        self.hysteresis_max_safe = np.where(self.hysteresis_max_nm > 0.0, self.hysteresis_max_nm, 1.0)
+        b[kernels.J_DAMPING] = p.damping_nms_rad
+        b[kernels.J_SIGMA] = p.hysteresis_stiffness_nm_rad
+        self.hysteresis_max_nm = b[kernels.J_TAU_H_MAX]
+        self.hysteresis_max_nm[:] = 0.5 * p.k1_nm_rad * p.hysteresis_rad
+        b[kernels.J_TAU_H_MAX_SAFE] = np.where(self.hysteresis_max_nm > 0.0, self.hysteresis_max_nm, 1.0)
         self.has_hysteresis = bool(np.any(p.hysteresis_rad > 0.0))
-        self.kt_factor = 1.0 + p.torque_constant_error
+        b[kernels.J_KT_FACTOR] = 1.0 + p.torque_constant_error
         # Joint-side form of the voltage bound: N·Kt·(±U − Kt·N·θ̇m)/R; unlimited joints get U = ∞.
         limited = p.bus_voltage_v > 0.0
         self.voltage_limited = bool(limited.any())
-        self.v_gain = np.where(
+        b[kernels.J_V_GAIN] = np.where(
             limited,
             p.gear_ratio * p.motor_torque_constant_nm_a / np.where(limited, p.winding_resistance_ohm, 1.0),
             1.0,
         )
-        self.v_speed = np.where(limited, p.motor_torque_constant_nm_a * p.gear_ratio, 0.0)
-        self.v_bus = np.where(limited, p.bus_voltage_v, np.inf)
-        self.state = np.zeros((2, n))  # rows θ (motor angle / N, rad), ω; updated in place
+        b[kernels.J_V_SPEED] = np.where(limited, p.motor_torque_constant_nm_a * p.gear_ratio, 0.0)
+        b[kernels.J_V_BUS] = np.where(limited, p.bus_voltage_v, np.inf)
+        self.state = b[kernels.J_THETA : kernels.J_OMEGA + 1]  # rows θ (motor angle / N, rad), ω
         self.theta, self.omega = self.state
-        self.phi = np.zeros(n)  # gear deflection at the last sub-step (for the hysteresis element)
-        self.tau_h = np.zeros(n)
-        self.current_torque_nm = np.zeros(n)  # Kt_nominal · i, joint side: what the drive reports
-        self.gear_torque_nm = np.zeros(n)
+        self.phi = b[kernels.J_PHI]  # gear deflection at the last sub-step (for the hysteresis element)
+        self.tau_h = b[kernels.J_TAU_H]
+        self.current_torque_nm = b[kernels.J_CURRENT]  # Kt_nominal · i, joint side: what the drive reports
+        self.gear_torque_nm = b[kernels.J_GEAR]
+        self._brake = False
         self.set_substep(1.0)
 
     def set_substep(self, h_s: float) -> None:
         self.h = h_s
-        self.h_over_inertia = h_s / self.inertia
+        b = self.buffer
+        b[kernels.J_H_OVER_INERTIA] = h_s / self.inertia
         bandwidth = self.p.current_bandwidth_hz
-        self.current_alpha = np.where(bandwidth > 0.0, 1.0 - np.exp(-2.0 * np.pi * bandwidth * h_s), 1.0)
+        b[kernels.J_ALPHA] = np.where(bandwidth > 0.0, 1.0 - np.exp(-2.0 * np.pi * bandwidth * h_s), 1.0)
 
     def reset(self, q: np.ndarray, qd: np.ndarray, gear_torque_nm: np.ndarray) -> None:
         """Motors where the links are, the gear wound up to carry `gear_torque_nm` (static load)."""
-        self.phi = self.spring.deflection(np.asarray(gear_torque_nm, float))
+        self.phi[:] = self.spring.deflection(np.asarray(gear_torque_nm, float))
         np.add(np.asarray(q, float), self.phi, out=self.theta)
         self.omega[:] = qd
-        self.tau_h = np.zeros_like(self.theta)
-        self.current_torque_nm = np.zeros_like(self.theta)
-        self.gear_torque_nm = self.spring.torque(self.phi)
+        self.tau_h[:] = 0.0
+        self.current_torque_nm[:] = 0.0
+        self.gear_torque_nm[:] = self.spring.torque(self.phi)
+
+    def hold(self, command_nm: np.ndarray, friction_nm: np.ndarray, brake_nm: np.ndarray | None) -> None:
+        """What stays the same over a period's sub-steps: the torque command, the motor side's friction
+        and the brake's holding torque per joint (0: released), or None (no brake anywhere)."""
+        b = self.buffer
+        b[kernels.J_COMMAND] = command_nm
+        b[kernels.J_FRICTION] = friction_nm
+        self._brake = brake_nm is not None
+        if self._brake:
+            b[kernels.J_BRAKE] = brake_nm
+
+    def advance(self, link_state: np.ndarray) -> np.ndarray:
+        """One sub-step from the link state (rows q, q̇ of one (2, n) array): returns the gear torque
+        for the link (a view, overwritten by the next sub-step), and advances the current loop and
+        the motor side by h against that same torque (symplectic Euler, as PyBullet steps the link)."""
+        kernels.flexible_substep(
+            self.buffer, link_state, self.h, self.has_hysteresis, self.voltage_limited, self._brake
+        )
+        return self.gear_torque_nm
 
     def substep(
         self,
@@ -177,32 +201,6 @@ class FlexibleJoints:
         friction_nm: np.ndarray,
         brake_nm: np.ndarray | None,
     ) -> np.ndarray:
-        """One sub-step from the link state (q, q̇): returns the gear torque for the link, and
-        advances the current loop and the motor side by h against that same torque (symplectic
-        Euler, as PyBullet steps the link). `brake_nm`: holding torque per joint (0: released), or None."""
-        phi = self.theta - q
-        if self.has_hysteresis:
-            step = phi - self.phi
-            tau_h = self.tau_h + self.sigma * step * (
-                1.0 - np.sign(step) * self.tau_h / self.hysteresis_max_safe
-            )
-            self.tau_h = np.minimum(np.maximum(tau_h, -self.hysteresis_max_nm), self.hysteresis_max_nm)
-            self.phi = phi
-        gear = self.spring.torque(phi) + self.tau_h + self.damping * (self.omega - qd)
-        self.gear_torque_nm = gear
-
-        current = self.current_torque_nm + self.current_alpha * (command_nm - self.current_torque_nm)
-        if self.voltage_limited:
-            back_emf = self.v_speed * self.omega
-            current = np.minimum(
-                np.maximum(current, self.v_gain * (-self.v_bus - back_emf)),
-                self.v_gain * (self.v_bus - back_emf),
-            )
-        self.current_torque_nm = current
-        net = current * self.kt_factor - friction_nm - gear
-        if brake_nm is not None:  # the brake sits on the motor shaft: it stops the rotor within its torque
-            need = -self.omega / self.h_over_inertia - net
-            net = net + np.minimum(np.maximum(need, -brake_nm), brake_nm)
-        np.add(self.omega, net * self.h_over_inertia, out=self.omega)
-        np.add(self.theta, self.omega * self.h, out=self.theta)
-        return gear
+        """hold() and advance() in one call, from separate q and q̇."""
+        self.hold(command_nm, friction_nm, brake_nm)
+        return self.advance(np.array([q, qd], dtype=float))

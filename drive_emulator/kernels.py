@@ -137,3 +137,62 @@ def rigid_torque(buf, qdd, armature):
         if buf[BRAKED, j] != 0.0:
             tau = 0.0
         buf[TAU, j] = tau
+
+
+# -- the flexible joints (joint.py): rows of FlexibleJoints.buffer ----------------------------------
+J_THETA, J_OMEGA = 0, 1  # motor angle / N, its rate (FlexibleJoints.state is these two rows)
+J_PHI, J_TAU_H, J_CURRENT, J_GEAR = 2, 3, 4, 5  # last deflection, hysteresis torque, Kt_nominal·i, gear
+J_COMMAND, J_FRICTION, J_BRAKE = 6, 7, 8  # held over the period: torque command, friction, brake torque
+J_K1, J_DK2, J_DK3, J_PHI1, J_PHI2 = 9, 10, 11, 12, 13  # the gear's curve (GearSpring)
+J_DAMPING, J_SIGMA, J_TAU_H_MAX, J_TAU_H_MAX_SAFE = 14, 15, 16, 17
+J_ALPHA, J_KT_FACTOR, J_V_GAIN, J_V_SPEED, J_V_BUS, J_H_OVER_INERTIA = 18, 19, 20, 21, 22, 23
+J_ROWS = 24
+
+_SPRING = float64(float64, float64, float64, float64, float64, float64)
+
+
+def _spring_torque(phi, k1, dk2, dk3, phi1, phi2):
+    """The catalogue's curve: K1·|φ| plus each later segment's change of slope beyond its knee
+    (three slopes, two knees), odd in φ."""
+    a = abs(phi)
+    t = k1 * a + dk2 * np.maximum(a - phi1, 0.0) + dk3 * np.maximum(a - phi2, 0.0)
+    return np.copysign(t, phi)
+
+
+# One definition, two compiled forms: a scalar function for the sub-step kernel and a numpy ufunc
+# (broadcasting) for GearSpring.torque.
+spring_torque_scalar = numba.njit(_SPRING, **_OPTIONS)(_spring_torque)
+spring_torque = numba.vectorize([_SPRING], cache=True)(_spring_torque)
+
+
+@numba.njit(void(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean), **_OPTIONS)
+def flexible_substep(j, link, h, hysteresis, voltage_limited, brake):
+    """One sub-step of every flexible joint (joint.py, FlexibleJoints.substep) from the link state
+    (rows q, q̇): the gear torque into J_GEAR, the current loop and the motor side advanced by h."""
+    for i in range(j.shape[1]):
+        phi = j[J_THETA, i] - link[0, i]
+        if hysteresis:
+            step = phi - j[J_PHI, i]
+            tau_h = j[J_TAU_H, i]
+            tau_h = tau_h + (j[J_SIGMA, i] * step) * (1.0 - (np.sign(step) * tau_h) / j[J_TAU_H_MAX_SAFE, i])
+            j[J_TAU_H, i] = np.minimum(np.maximum(tau_h, -j[J_TAU_H_MAX, i]), j[J_TAU_H_MAX, i])
+            j[J_PHI, i] = phi
+        spring = spring_torque_scalar(phi, j[J_K1, i], j[J_DK2, i], j[J_DK3, i], j[J_PHI1, i], j[J_PHI2, i])
+        omega = j[J_OMEGA, i]
+        gear = (spring + j[J_TAU_H, i]) + j[J_DAMPING, i] * (omega - link[1, i])
+        j[J_GEAR, i] = gear
+        current = j[J_CURRENT, i]
+        current = current + j[J_ALPHA, i] * (j[J_COMMAND, i] - current)
+        if voltage_limited:
+            back_emf = j[J_V_SPEED, i] * omega
+            low = j[J_V_GAIN, i] * (-j[J_V_BUS, i] - back_emf)
+            high = j[J_V_GAIN, i] * (j[J_V_BUS, i] - back_emf)
+            current = np.minimum(np.maximum(current, low), high)
+        j[J_CURRENT, i] = current
+        net = (current * j[J_KT_FACTOR, i] - j[J_FRICTION, i]) - gear
+        if brake:  # the brake sits on the motor shaft: it stops the rotor within its torque
+            need = (-omega) / j[J_H_OVER_INERTIA, i] - net
+            net = net + np.minimum(np.maximum(need, -j[J_BRAKE, i]), j[J_BRAKE, i])
+        omega = omega + net * j[J_H_OVER_INERTIA, i]
+        j[J_OMEGA, i] = omega
+        j[J_THETA, i] = j[J_THETA, i] + omega * h

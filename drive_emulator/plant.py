@@ -331,7 +331,7 @@ class Plant:
         period; the brake holds the motor.
         """
         if self.joints is not None:
-            self._step_flexible(np.asarray(joint_torque_nm, float), np.asarray(friction_nm, float))
+            self._step_flexible(joint_torque_nm, friction_nm)
             return
         tau = self._tau
         if friction_nm is None:
@@ -350,11 +350,15 @@ class Plant:
     def _step_flexible(self, command_nm: np.ndarray, friction_nm: np.ndarray) -> None:
         joints, c, body, indices = self.joints, self.client, self.body, self.joint_indices
         assert joints is not None
-        brake = np.where(self._braked, self._brake_force, 0.0) if self._braked.any() else None
+        joints.hold(
+            command_nm,
+            friction_nm,
+            np.where(self._braked, self._brake_force, 0.0) if self._any_braked else None,
+        )
         for _ in range(self.substeps):
-            # The gear torque of the sub-step's start drives the motor (joints.substep) and the link
+            # The gear torque of the sub-step's start drives the motor (joints.advance) and the link
             # (PyBullet, whose step is the same symplectic Euler).
-            gear = joints.substep(self._q, self._qd, command_nm, friction_nm, brake)
+            gear = joints.advance(self._state)
             p.setJointMotorControlArray(
                 body, indices, p.TORQUE_CONTROL, forces=gear.tolist(), physicsClientId=c
             )
