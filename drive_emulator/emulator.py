@@ -251,9 +251,8 @@ class DriveEmulator:
         # Transport delay (the command received now acts `delay` cycles later), saturation at 0x6072,
         # enable; and the arguments of the friction's transcendentals (kernels.command).
         plant = self.plant
-        motor = (
-            plant.motor_state
-        )  # rows q, q̇ as the drive's own (motor) encoder sees them; the link's if rigid
+        # rows q, q̇ as the drive's own (motor) encoder sees them; the link's if rigid
+        motor = plant.motor_state
         self._delay_head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
         torque = self.motor_torque_nm
         if self._any_stopping:
