@@ -22,6 +22,9 @@ Integration: symplectic (semi-implicit) Euler on both sides, the same scheme as 
 with the period split into sub-steps so that the stiffest mode (the wrist's small link inertia on
 the gear) has |λ|·h ≤ 1 — half the scheme's stability limit of 2. The number of sub-steps comes
 from the eigenvalues of the linearised two-mass system at the current pose and payload.
+
+A sub-step's arithmetic is one compiled loop over the joints (kernels.flexible_substep, the same
+operations in the same order as the formulas above), on one buffer holding the state and parameters.
 """
 
 from __future__ import annotations

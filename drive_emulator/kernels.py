@@ -5,7 +5,8 @@ Bit for bit what the plain numpy expressions give: every kernel does, per elemen
 operations in the same order (+ − × ÷, min/max, |x|, rint half to even, casts), and fastmath is off
 (no reassociation, no fused multiply-add). Transcendentals are not computed here: numpy's tanh, exp
 and sin (SIMD) differ from libm's in the last bit for some inputs, so the emulator calls numpy
-between the kernels — `command` writes their arguments, `friction` reads their values.
+between the kernels — `command` writes their arguments, `friction` reads their values. The
+plant's own kernels: `rigid_torque` (armature and brake, plant.py) and `flexible_substep` (joint.py).
 
 The state is packed in a few preallocated 2-D float64 buffers, rows = quantities, columns = joints
 (the row numbers below), because a call's dispatch cost grows with the number of array arguments.
