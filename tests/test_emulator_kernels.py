@@ -129,3 +129,69 @@ def _compare(config, emulator, cycles):
         moved += bool(np.any(qd != 0.0))
     assert all(d.torque_enabled for d in emulator.drives)  # no quick stop, no fault in between
     assert moved > cycles // 2  # the friction was compared with the joints moving
+
+
+def test_flexible_substep_matches_the_numpy_model():
+    """kernels.flexible_substep against joint.py's formulas in numpy: gear (curve + Dahl hysteresis +
+    damping), current loop with the voltage bound, torque-constant error, brake, symplectic Euler."""
+    from drive_emulator.joint import FlexibleJoints
+
+    config = load_emulator_config(ARM6_FLEXIBLE)
+    p = config.flexible_parameters()
+    joints = FlexibleJoints(p)
+    h = 1e-4
+    joints.set_substep(h)
+    spring = joints.spring
+    n = len(p.k1_nm_rad)
+    rng = np.random.default_rng(3)
+    theta, omega = rng.normal(0.0, 2e-3, n), rng.normal(0.0, 3.0, n)
+    joints.theta[:], joints.omega[:] = theta, omega
+    phi_last, tau_h, current = np.zeros(n), np.zeros(n), np.zeros(n)
+    sigma = np.where(p.hysteresis_rad > 0.0, p.k1_nm_rad, 0.0)
+    tau_h_max = 0.5 * p.k1_nm_rad * p.hysteresis_rad
+    safe = np.where(tau_h_max > 0.0, tau_h_max, 1.0)
+    damping = 2.0 * p.damping_ratio * np.sqrt(p.k1_nm_rad * p.motor_inertia_kgm2)
+    alpha = 1.0 - np.exp(-2.0 * np.pi * p.current_bandwidth_hz * h)
+    gain = p.gear_ratio * p.motor_torque_constant_nm_a / p.winding_resistance_ohm
+    speed = p.motor_torque_constant_nm_a * p.gear_ratio
+    h_over_inertia = h / p.motor_inertia_kgm2
+    limited = 0
+    for k in range(400):
+        q, qd = rng.normal(0.0, 2e-3, n), rng.normal(0.0, 3.0, n)
+        command = rng.normal(0.0, 200.0, n)  # large enough to reach the voltage bound at times
+        friction = rng.normal(0.0, 2.0, n)
+        brake = rng.uniform(0.0, 5.0, n) * (rng.random(n) < 0.5) if k % 3 == 0 else None
+        gear_out = joints.substep(q, qd, command, friction, brake).copy()
+
+        phi = theta - q
+        step = phi - phi_last
+        tau_h = tau_h + sigma * step * (1.0 - np.sign(step) * tau_h / safe)
+        tau_h = np.minimum(np.maximum(tau_h, -tau_h_max), tau_h_max)
+        phi_last = phi
+        a = np.abs(phi)
+        curve = np.copysign(
+            spring.k1 * a
+            + spring.dk2 * np.maximum(a - spring.phi1, 0.0)
+            + spring.dk3 * np.maximum(a - spring.phi2, 0.0),
+            phi,
+        )
+        gear = curve + tau_h + damping * (omega - qd)
+        current = current + alpha * (command - current)
+        back_emf = speed * omega
+        bounded = np.minimum(
+            np.maximum(current, gain * (-p.bus_voltage_v - back_emf)), gain * (p.bus_voltage_v - back_emf)
+        )
+        limited += bool(np.any(bounded != current))
+        current = bounded
+        net = current * (1.0 + p.torque_constant_error) - friction - gear
+        if brake is not None:
+            need = -omega / h_over_inertia - net
+            net = net + np.minimum(np.maximum(need, -brake), brake)
+        omega = omega + net * h_over_inertia
+        theta = theta + omega * h
+
+        np.testing.assert_array_equal(gear_out, gear, err_msg=f"sub-step {k}")
+        np.testing.assert_array_equal(joints.current_torque_nm, current, err_msg=f"sub-step {k}")
+        np.testing.assert_array_equal(joints.omega, omega, err_msg=f"sub-step {k}")
+        np.testing.assert_array_equal(joints.theta, theta, err_msg=f"sub-step {k}")
+    assert limited > 10  # the voltage bound was active in some sub-steps
