@@ -89,7 +89,7 @@ class GearSpring:
     def torque(self, phi: np.ndarray) -> np.ndarray:
         # K1·|φ| plus each later segment's change of slope beyond its knee: three slopes, two knees
         # (kernels.py: the sub-step kernel uses the same function).
-        return kernels.spring_torque(phi, self.k1, self.dk2, self.dk3, self.phi1, self.phi2)
+        return kernels.spring_torques(phi, self.k1, self.dk2, self.dk3, self.phi1, self.phi2)
 
     def deflection(self, torque_nm: np.ndarray) -> np.ndarray:
         t = np.abs(torque_nm)

@@ -149,10 +149,9 @@ J_DAMPING, J_SIGMA, J_TAU_H_MAX, J_TAU_H_MAX_SAFE = 14, 15, 16, 17
 J_ALPHA, J_KT_FACTOR, J_V_GAIN, J_V_SPEED, J_V_BUS, J_H_OVER_INERTIA = 18, 19, 20, 21, 22, 23
 J_ROWS = 24
 
-_SPRING = float64(float64, float64, float64, float64, float64, float64)
 
-
-def _spring_torque(phi, k1, dk2, dk3, phi1, phi2):
+@numba.njit(float64(float64, float64, float64, float64, float64, float64), **_OPTIONS)
+def spring_torque(phi, k1, dk2, dk3, phi1, phi2):
     """The catalogue's curve: K1·|φ| plus each later segment's change of slope beyond its knee
     (three slopes, two knees), odd in φ."""
     a = abs(phi)
@@ -160,10 +159,9 @@ def _spring_torque(phi, k1, dk2, dk3, phi1, phi2):
     return np.copysign(t, phi)
 
 
-# One definition, two compiled forms: a scalar function for the sub-step kernel and a numpy ufunc
-# (broadcasting) for GearSpring.torque.
-spring_torque_scalar = numba.njit(_SPRING, **_OPTIONS)(_spring_torque)
-spring_torque = numba.vectorize([_SPRING], cache=True)(_spring_torque)
+# GearSpring.torque (start-up, tests): the same compiled function, broadcast element by element.
+# (numba.vectorize would cost ~0.14 s at every import: it builds its ufunc loop anew.)
+spring_torques = np.vectorize(spring_torque, otypes=[np.float64])
 
 
 @numba.njit(void(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean), **_OPTIONS)
@@ -178,7 +176,7 @@ def flexible_substep(j, link, h, hysteresis, voltage_limited, brake):
             tau_h = tau_h + (j[J_SIGMA, i] * step) * (1.0 - (np.sign(step) * tau_h) / j[J_TAU_H_MAX_SAFE, i])
             j[J_TAU_H, i] = np.minimum(np.maximum(tau_h, -j[J_TAU_H_MAX, i]), j[J_TAU_H_MAX, i])
             j[J_PHI, i] = phi
-        spring = spring_torque_scalar(phi, j[J_K1, i], j[J_DK2, i], j[J_DK3, i], j[J_PHI1, i], j[J_PHI2, i])
+        spring = spring_torque(phi, j[J_K1, i], j[J_DK2, i], j[J_DK3, i], j[J_PHI1, i], j[J_PHI2, i])
         omega = j[J_OMEGA, i]
         gear = (spring + j[J_TAU_H, i]) + j[J_DAMPING, i] * (omega - link[1, i])
         j[J_GEAR, i] = gear
