@@ -120,6 +120,7 @@ class DriveEmulator:
         self.time_s = 0.0
         self.communication_faults = 0
         self.rx = pdo.rx_image(n)  # last outputs received
+        self._rx_bytes = memoryview(self.rx.view(np.uint8))
         self.tx = pdo.tx_image(n)
         # Outputs arrive as the drive sees them; `delay` extra cycles pass before they act.
         delay = config.transport_delay_cycles
@@ -226,15 +227,16 @@ class DriveEmulator:
         """Lockstep: outputs in, one period, inputs out (a copy)."""
         self.set_outputs(rx)
         self.step()
-        return self.tx.copy()
+        return pdo.copy_image(self.tx)
 
     def set_outputs(self, rx: np.ndarray) -> None:
-        if rx.dtype != pdo.RXPDO or rx.shape != (self.n_drives,):
+        if rx.shape != (self.n_drives,) or (rx.dtype is not pdo.RXPDO and rx.dtype != pdo.RXPDO):
             raise ValueError(f"outputs must be {self.n_drives} RxPDO records, got {rx.dtype} {rx.shape}")
-        self.rx[:] = rx
+        pdo.write_image(self._rx_bytes, rx)
 
     def inputs(self) -> np.ndarray:
-        return self.tx.copy()
+        """The inputs sampled last (a read-only copy)."""
+        return pdo.copy_image(self.tx)
 
     def step(self) -> None:
         controlword, mode = self._rx_controlword, self._rx_mode

@@ -113,6 +113,7 @@ class ShmServer(EmulatorService):
         base = self.segment.mapping
         self._rx_slot: np.ndarray = np.frombuffer(base, pdo.RXPDO, self.n, REQ_OFFSET)
         self._tx_slot: np.ndarray = np.frombuffer(base, pdo.TXPDO, self.n, REP_OFFSET)
+        self._tx_bytes = memoryview(self._tx_slot.view(np.uint8))
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
 
@@ -125,11 +126,10 @@ class ShmServer(EmulatorService):
         if kind == KIND_PDO and length == self._rx_slot.nbytes:
             self.last_fresh_s = now_s
             emulator = self.emulator
+            emulator.set_outputs(self._rx_slot)
             if self.clock == "lockstep":
-                self._tx_slot[...] = emulator.exchange(self._rx_slot)
-            else:
-                emulator.set_outputs(self._rx_slot)
-                self._tx_slot[...] = emulator.tx
+                emulator.step()
+            pdo.write_image(self._tx_bytes, emulator.tx)
             cycle = emulator.cycle
             words[W_PLANT_CYCLE_LO] = cycle & 0xFFFFFFFF
             words[W_PLANT_CYCLE_HI] = cycle >> 32
@@ -197,7 +197,7 @@ class ShmServer(EmulatorService):
         segment = self.segment
         segment.words[W_CLOSED] = 1  # a waiting link sees LinkLost at once
         segment.futex.wake(W_REP_SEQ)
-        del self._rx_slot, self._tx_slot  # the views must go before the mapping can
+        del self._rx_slot, self._tx_slot, self._tx_bytes  # the views must go before the mapping can
         segment.close()
         try:
             os.unlink(self.path)

@@ -44,6 +44,7 @@ REPO = Path(__file__).resolve().parent.parent
 import controller.kernels  # noqa: E402, F401
 import drive_emulator.emulator  # noqa: E402, F401
 import transport.scaling  # noqa: E402, F401
+
 ARM6_DRIVES = REPO / "configs" / "arm6" / "drives.toml"
 ARM6_HOME = (0.0, -0.6, -1.0, 0.0, 1.6, 0.0)  # configs/default.toml [trajectory].home_q_rad
 

@@ -48,6 +48,18 @@ def tx_image(n_drives: int) -> np.ndarray:
     return np.zeros(n_drives, dtype=TXPDO)
 
 
+def copy_image(records: np.ndarray) -> np.ndarray:
+    """A fresh, read-only copy of a process image (as parse_image gives): its bytes copied, about
+    a third of what a structured copy costs for six drives."""
+    return np.frombuffer(records.tobytes(), dtype=records.dtype)
+
+
+def write_image(destination: memoryview, records: np.ndarray) -> None:
+    """Records into the bytes of a process image of the same layout (``memoryview(image.view(np.uint8))``):
+    its bytes, not a structured assignment field by field."""
+    destination[:] = records.tobytes()
+
+
 def parse_image(data: bytes, dtype: np.dtype, n_drives: int) -> np.ndarray:
     """Bytes of a process image → records. Raises ValueError on a size that is not n whole records."""
     expected = dtype.itemsize * n_drives

@@ -221,6 +221,7 @@ class ShmLink:
         self.stale_replies = 0
         self._rx_slot: np.ndarray | None = None
         self._tx_slot: np.ndarray | None = None
+        self._rx_bytes: memoryview | None = None  # the request slot's bytes (pdo.write_image)
         # per drive, AL status and AL status code (transport/link.py): 0 until the first answer
         self.al_state = np.zeros(0, dtype=np.uint8)
         self.al_status_code = np.zeros(0, dtype=np.uint16)
@@ -289,6 +290,7 @@ class ShmLink:
             base = segment.mapping
             self._rx_slot = np.frombuffer(base, pdo.RXPDO, self.n_drives, REQ_OFFSET)
             self._tx_slot = np.frombuffer(base, pdo.TXPDO, self.n_drives, REP_OFFSET)
+            self._rx_bytes = memoryview(self._rx_slot.view(np.uint8))
             self.al_state = np.zeros(self.n_drives, dtype=np.uint8)
             self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
         except BaseException:
@@ -413,14 +415,14 @@ class ShmLink:
 
     def send(self, rx: np.ndarray) -> None:
         """The first half of a cycle: the outputs into the request slot."""
-        slot = self._rx_slot
-        if slot is None:
+        slot, slot_bytes = self._rx_slot, self._rx_bytes
+        if slot is None or slot_bytes is None:
             raise LinkError("link is not open: call open() first")
         if not self.answered:
             self._settle()
         if self._open_segment().words[W_CLOSED]:
             raise LinkLost(f"{self.endpoint}: the emulator stopped")
-        slot[...] = rx
+        pdo.write_image(slot_bytes, rx)
         self._post(KIND_PDO, slot.nbytes)
 
     def receive(self) -> np.ndarray:
@@ -444,7 +446,7 @@ class ShmLink:
         # working counter to report; no answer (FrameMissed above) keeps the last known states.
         if self.al_state[0] != al.OP:
             self.al_state[:] = al.OP
-        return self._tx_slot.copy()
+        return pdo.copy_image(self._tx_slot)
 
     @property
     def plant_cycle(self) -> int:
@@ -453,7 +455,7 @@ class ShmLink:
 
     def close(self) -> None:
         segment, self.segment = self.segment, None
-        self._rx_slot = self._tx_slot = None
+        self._rx_slot = self._tx_slot = self._rx_bytes = None
         if self.pidfd is not None:
             os.close(self.pidfd)
             self.pidfd = None
