@@ -120,7 +120,7 @@ class DriveEmulator:
         self.time_s = 0.0
         self.communication_faults = 0
         self.rx = pdo.rx_image(n)  # last outputs received
-        self._rx_bytes = memoryview(self.rx.view(np.uint8))
+        self._rx_bytes = self.rx.view(np.uint8).data
         self.tx = pdo.tx_image(n)
         # Outputs arrive as the drive sees them; `delay` extra cycles pass before they act.
         delay = config.transport_delay_cycles

@@ -53,10 +53,14 @@ PLANT_ROWS = 3
 
 _RX = numba.typeof(pdo.rx_image(1))
 _TX = numba.typeof(pdo.tx_image(1))
-_OPTIONS = {"cache": True, "nogil": True, "fastmath": False}
 
 
-@numba.njit(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]), **_OPTIONS)
+def _kernel(signature):
+    """An eagerly compiled, cached kernel (fastmath off: see the module doc)."""
+    return numba.njit(signature, cache=True, nogil=True, fastmath=False)
+
+
+@_kernel(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]))
 def command(rx, ints, head, f, motor):
     """This cycle's command into the delay line, the one from `delay` cycles ago out: the motor
     torque, and the transcendentals' arguments from the motor state (rows q, q̇). Returns the new head."""
@@ -78,7 +82,7 @@ def command(rx, ints, head, f, motor):
     return head
 
 
-@numba.njit(void(float64[:, ::1], float64[:, ::1]), **_OPTIONS)
+@_kernel(void(float64[:, ::1], float64[:, ::1]))
 def friction(f, motor):
     """friction = (fv1·q̇ + fv2·s·q̇·q̇ + fc·s + fo + (stiction·exp(−b·b) + μ·|τ_motor|)·s
     + ripple·sin(k·q + φ)) · released, summed left to right; TANH, EXP, SIN hold the numpy values."""
@@ -95,7 +99,7 @@ def friction(f, motor):
         f[FRICTION, j] = total * f[RELEASED, j]  # a braked joint does not slide
 
 
-@numba.njit(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], int64), **_OPTIONS)
+@_kernel(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], int64))
 def sample(tx, f, motor, torque_actual_nm, flags):
     """Position, velocity and torque actual into the TxPDO: counts = q·cpr (+ glitch), velocity =
     q̇·cpr, torque = τ_actual / (N·m/‰), each + std·z where noisy, rounded half to even; position
@@ -128,7 +132,7 @@ def sample(tx, f, motor, torque_actual_nm, flags):
     return over
 
 
-@numba.njit(void(float64[:, ::1], float64[::1], boolean), **_OPTIONS)
+@_kernel(void(float64[:, ::1], float64[::1], boolean))
 def rigid_torque(buf, qdd, armature):
     """PyBullet's torque: τ − Ia∘q̈ (if `armature`), 0 on a braked joint (its brake motor holds it)."""
     for j in range(buf.shape[1]):
@@ -150,7 +154,7 @@ J_ALPHA, J_KT_FACTOR, J_V_GAIN, J_V_SPEED, J_V_BUS, J_H_OVER_INERTIA = 18, 19, 2
 J_ROWS = 24
 
 
-@numba.njit(float64(float64, float64, float64, float64, float64, float64), **_OPTIONS)
+@_kernel(float64(float64, float64, float64, float64, float64, float64))
 def spring_torque(phi, k1, dk2, dk3, phi1, phi2):
     """The catalogue's curve: K1·|φ| plus each later segment's change of slope beyond its knee
     (three slopes, two knees), odd in φ."""
@@ -164,7 +168,7 @@ def spring_torque(phi, k1, dk2, dk3, phi1, phi2):
 spring_torques = np.vectorize(spring_torque, otypes=[np.float64])
 
 
-@numba.njit(void(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean), **_OPTIONS)
+@_kernel(void(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean))
 def flexible_substep(j, link, h, hysteresis, voltage_limited, brake):
     """One sub-step of every flexible joint (joint.py, FlexibleJoints.substep) from the link state
     (rows q, q̇): the gear torque into J_GEAR, the current loop and the motor side advanced by h."""

@@ -331,6 +331,8 @@ class Plant:
         period; the brake holds the motor.
         """
         if self.joints is not None:
+            if friction_nm is None:
+                raise ValueError("a flexible plant steps with the motor side's friction (friction_nm)")
             self._step_flexible(joint_torque_nm, friction_nm)
             return
         tau = self._tau

@@ -113,7 +113,7 @@ class ShmServer(EmulatorService):
         base = self.segment.mapping
         self._rx_slot: np.ndarray = np.frombuffer(base, pdo.RXPDO, self.n, REQ_OFFSET)
         self._tx_slot: np.ndarray = np.frombuffer(base, pdo.TXPDO, self.n, REP_OFFSET)
-        self._tx_bytes = memoryview(self._tx_slot.view(np.uint8))
+        self._tx_bytes = self._tx_slot.view(np.uint8).data
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
 

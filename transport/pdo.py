@@ -55,7 +55,7 @@ def copy_image(records: np.ndarray) -> np.ndarray:
 
 
 def write_image(destination: memoryview, records: np.ndarray) -> None:
-    """Records into the bytes of a process image of the same layout (``memoryview(image.view(np.uint8))``):
+    """Records into the bytes of a process image of the same layout (``image.view(np.uint8).data``):
     its bytes, not a structured assignment field by field."""
     destination[:] = records.tobytes()
 
