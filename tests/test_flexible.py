@@ -235,7 +235,9 @@ def test_rigid_switch_reproduces_the_plant_before_flexible_joints():
 
 def test_rigid_switch_gives_the_same_cycle_log_record_by_record():
     """A short lockstep PPC+STDO run at 3.2 kg over ZeroMQ: every cycle-log record (timing fields
-    aside) equal to the one main's code logged before flexible joints existed."""
+    aside) equal to the reference's (tests/data/make_rigid_reference.py: logged since the
+    controller's arithmetic was compiled, on a plant that is bit for bit the one before flexible
+    joints, as the test above checks)."""
     reference = np.load(DATA / "rigid_reference.npz")
     records = lockstep_log()
     np.testing.assert_array_equal(np.array(records["q"][:200]), reference["log_q_head"])

@@ -4,6 +4,12 @@ Run with main's code before flexible joints (a820787; drive_emulator/ as at 6e2c
     PYTHONPATH=<that checkout> python tests/data/make_rigid_reference.py
 tests/test_flexible.py replays the same inputs on today's code with the rigid drives file and asks
 for identical outputs, record by record.
+
+The cycle log's part (log_digests, log_q_head) was made again when the controller's arithmetic was
+compiled (controller/kernels.py: tanh from libm, M a summed in joint order and a Cholesky solve of
+its own round differently in the last bit, and PPC+STDO's observer carries that into its records),
+with ``--log-only``, which keeps the plant's part (tx, q, qd: the emulator still gives those bit
+for bit).
 """
 
 from __future__ import annotations
@@ -76,7 +82,11 @@ def lockstep_log(controller: str = "ppc_stdo", payload_kg: float = 3.2):
 
 
 if __name__ == "__main__":
-    tx, q, qd = emulator_run(REPO / "configs" / "arm6" / "drives.toml")
+    if "--log-only" in sys.argv[1:]:
+        kept = np.load(HERE / "rigid_reference.npz")
+        tx, q, qd = kept["tx"], kept["q"], kept["qd"]
+    else:
+        tx, q, qd = emulator_run(REPO / "configs" / "arm6" / "drives.toml")
     records = lockstep_log()
     np.savez_compressed(
         HERE / "rigid_reference.npz",
