@@ -14,7 +14,9 @@
     Foxglove attached), and its lateness/cycle-time p99 over (a)'s; ``--no-live`` skips it.
 (c) ``lockstep_x_realtime`` also over shared memory (``shm``); ``lockstep_wall_cycle_us`` is the
     wall time per cycle of each (period ÷ x_realtime, everything the loop does).
-(d) ``parts_us`` — the pieces: each law's step, the plant step, the whole emulator step, the
+(d) ``parts_us`` — the pieces: each law's step, the plant step, the whole emulator step (its
+    ``exchange``, timed in alternating blocks with its PyBullet floor; ``emulator_step_in_loop`` is
+    the same step inside the in-process lockstep loop, with the caches the controller left), the
     ZeroMQ and shared-memory exchange round trips (back-to-back, and paced in (a)), the lockstep
     exchange (round trip + emulator step), the loop's own read and log-copy time.
 (e) ``floors_us`` — what each part cannot go below, measured in the same run: pinocchio's crba +
@@ -647,35 +649,60 @@ def pinocchio_floor(scenario: Scenario, states: dict, n: int = 5000) -> dict:
     return _p(_time_calls(once, n))
 
 
-def pybullet_floor(scenario: Scenario, n: int = 3000) -> dict:
-    """The emulator step's floor: PyBullet alone on the emulator's own world (same URDF, period,
-    joints): torques in, one stepSimulation, the joint states read — no drive, friction or checks."""
-    import pybullet as p
-
+def _enabled_emulator(scenario: Scenario):
+    """The scenario's emulator in this process, every drive in Operation enabled (CST) holding the
+    arm at home, and the RxPDO that holds it."""
     from drive_emulator.config import load_emulator_config
     from drive_emulator.emulator import DriveEmulator
 
     config = load_emulator_config(scenario.emulator_path)
     home = np.array(scenario.section("trajectory")["home_q_rad"], dtype=float)
     emulator = DriveEmulator(config, initial_q=home)
+    n = emulator.n_drives
+    hold = emulator.plant.inverse_dynamics(home, np.zeros(n), np.zeros(n))
+    rx = pdo.rx_image(n)
+    rx["mode"] = 10  # CST
+    rx["target_torque"] = np.round(hold / emulator.scaling.nm_per_permille).astype(np.int16)
+    for controlword in (0x06, 0x07, 0x0F):  # shutdown, switch on, enable operation
+        rx["controlword"] = controlword
+        emulator.exchange(rx)
+    return emulator, rx, hold
+
+
+def emulator_and_pybullet_floor(scenario: Scenario, blocks: int = 30, block: int = 100) -> tuple[dict, dict]:
+    """The emulator's lockstep step (``exchange``: outputs in, drives, friction, plant, sampling,
+    inputs out) and its floor, PyBullet alone on the emulator's own world (same URDF, period,
+    joints: torques in, one stepSimulation, the joint states read — no drive, friction or checks),
+    timed the same way: alternating blocks of ``block`` calls of each, so both run with warm caches
+    and a slow phase of the machine hits both alike. Returns (emulator step, floor), µs."""
+    import pybullet as p
+
+    emulator, rx, _ = _enabled_emulator(scenario)
+    bare, _, hold = _enabled_emulator(scenario)
     try:
-        plant = emulator.plant
-        plant.set_brakes(np.zeros(plant.n, dtype=bool), emulator.brake_torque_nm)
+        plant = bare.plant
+        plant.set_brakes(np.zeros(plant.n, dtype=bool), bare.brake_torque_nm)
         body, joints, client = plant.body, plant.joint_indices, plant.client
-        hold = plant.inverse_dynamics(home, np.zeros(plant.n), np.zeros(plant.n)).tolist()
+        torques = hold.tolist()
         set_torques, step, states = p.setJointMotorControlArray, p.stepSimulation, p.getJointStates
         torque_control = p.TORQUE_CONTROL
 
-        def once(i: int) -> None:
-            set_torques(body, joints, torque_control, forces=hold, physicsClientId=client)
+        def floor(i: int) -> None:
+            set_torques(body, joints, torque_control, forces=torques, physicsClientId=client)
             step(physicsClientId=client)
             states(body, joints, physicsClientId=client)
 
-        for i in range(50):
-            once(i)
-        return _p(_time_calls(once, n))
+        def emulator_step(i: int, exchange=emulator.exchange) -> None:
+            exchange(rx)
+
+        floor_ns, step_ns = [], []
+        for _ in range(blocks):
+            floor_ns.append(_time_calls(floor, block))
+            step_ns.append(_time_calls(emulator_step, block))
+        return _p(np.concatenate(step_ns)), _p(np.concatenate(floor_ns))
     finally:
         emulator.close()
+        bare.close()
 
 
 def _with_spin(scenario: Scenario, spin_us: float) -> Scenario:
@@ -736,9 +763,10 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
     rtt = zmq_round_trip(scenario)
     shm_rtt = zmq_round_trip(scenario, transport="shm")
     echo = zmq_echo()
+    emulator_step, pybullet_floor = emulator_and_pybullet_floor(scenario)
     floors = {
         "pinocchio_crba_rnea": pinocchio_floor(scenario, states),
-        "pybullet_step_read": pybullet_floor(scenario),
+        "pybullet_step_read": pybullet_floor,
         "zmq_echo": echo,
         "shm_echo": shm_echo(),
     }
@@ -752,7 +780,8 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
     parts = {
         "controller_step": steps,
         "plant_step": inproc["plant_step_us"],
-        "emulator_step": inproc["emulator_step_us"],
+        "emulator_step": emulator_step,
+        "emulator_step_in_loop": inproc["emulator_step_us"],
         "zmq_echo": echo,
         "zmq_exchange": rtt,
         "zmq_exchange_paced": rt["write_us"],
@@ -792,7 +821,9 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
         "controller_step_ppc_stdo_p99_to_floor_p50": (
             ppc["p99"] / floors["pinocchio_crba_rnea"]["p50"] if ppc["p99"] is not None else None
         ),
-        "emulator_step": _ratio(inproc["emulator_step_us"], floors["pybullet_step_read"]),
+        "emulator_step": _ratio(emulator_step, floors["pybullet_step_read"]),
+        # in the lockstep loop, between the controller's steps (caches cold), over the warm floor
+        "emulator_step_in_loop": _ratio(inproc["emulator_step_us"], floors["pybullet_step_read"]),
         "plant_step": _ratio(inproc["plant_step_us"], floors["pybullet_step_read"]),
         "zmq_exchange": _ratio(rtt, floors["zmq_echo"]),
         "shm_exchange": _ratio(shm_rtt, floors["shm_echo"]),

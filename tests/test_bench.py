@@ -87,6 +87,7 @@ def test_hil_bench_json_has_the_documented_keys():
     for key in (
         "plant_step",
         "emulator_step",
+        "emulator_step_in_loop",
         "zmq_echo",
         "zmq_exchange",
         "zmq_exchange_paced",
