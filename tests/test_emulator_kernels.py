@@ -7,9 +7,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import ARM6_DRIVES
 
 from drive_emulator.config import NoiseConfig, load_emulator_config
-from tests.conftest import ARM6_DRIVES
 from transport import cia402, pdo
 
 ARM6_FLEXIBLE = ARM6_DRIVES.parent / "drives_flexible.toml"
