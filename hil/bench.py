@@ -460,26 +460,48 @@ def lockstep_speed(
 
 
 # ------------------------------------------------------------------------------ (d) parts
-def controller_steps(scenario: Scenario, states: dict, n: int = 5000) -> dict:
-    """law.step per law on recorded states (q, q̇, references of a lockstep run), µs."""
+def controller_steps_and_floor(
+    scenario: Scenario, states: dict, blocks: int = 25, block: int = 200
+) -> tuple[dict, dict]:
+    """law.step per law on recorded states (q, q̇, references of a lockstep run), and its floor:
+    pin.crba(q) + pin.rnea(q_d, q̇_d, 0) on the controller's model (the two pinocchio calls PPC+STDO
+    needs) on the same states, nothing else; timed in alternating blocks of ``block`` calls, so a
+    slow phase of the machine hits all alike. Returns ({law: µs}, floor µs)."""
+    import pinocchio as pin
+
     model, _ = load_model(scenario, "auto")
     delay = scenario.cycle.command_delay_cycles
     m = len(states["q"])
-    out = {}
+    args = [
+        tuple(np.ascontiguousarray(states[k][i % m]) for k in ("q", "qd", "q_d", "qd_d", "qdd_d"))
+        for i in range(min(blocks * block, m))
+    ]
+    pin_model, data = model.pin_model, model.pin_model.createData()
+    zero = np.zeros(pin_model.nv)
+    crba, rnea = pin.crba, pin.rnea
+
+    def floor(i: int) -> None:
+        q, _, q_d, qd_d, _ = args[i % len(args)]
+        crba(pin_model, data, q)
+        rnea(pin_model, data, q_d, qd_d, zero)
+
+    steps = {}
     for name in LAW_NAMES:
         law = make_law(
             name, model, scenario.period_s, scenario.controller_gains(name), input_delay_steps=delay
         )
         law.reset(states["q"][0], states["qd"][0])
-        args = [
-            tuple(np.ascontiguousarray(states[k][i % m]) for k in ("q", "qd", "q_d", "qd_d", "qdd_d"))
-            for i in range(min(n, m))
-        ]
         for a in args[:50]:  # warm up
             law.step(*a)
         law.reset(states["q"][0], states["qd"][0])
-        out[name] = _p(_time_calls(lambda i, law=law, args=args: law.step(*args[i % len(args)]), n))
-    return out
+        steps[name] = lambda i, law=law: law.step(*args[i % len(args)])
+    calls: dict[str, list] = {name: [] for name in ("floor", *steps)}
+    for k in range(blocks):
+        calls["floor"].append(_time_calls(lambda i, k=k: floor(k * block + i), block))
+        for name, step in steps.items():
+            calls[name].append(_time_calls(lambda i, k=k, step=step: step(k * block + i), block))
+    timed = {name: _p(np.concatenate(ns)) for name, ns in calls.items()}
+    return {name: timed[name] for name in steps}, timed["floor"]
 
 
 def zmq_round_trip(scenario: Scenario, n: int = 3000, transport: str = "zmq") -> dict:
@@ -625,30 +647,6 @@ def shm_echo(n: int = 3000) -> dict:
 
 
 # ------------------------------------------------------------------------------ floors
-def pinocchio_floor(scenario: Scenario, states: dict, n: int = 5000) -> dict:
-    """The controller step's floor: pin.crba(q) + pin.rnea(q_d, q̇_d, 0) on the controller's model,
-    the two pinocchio calls PPC+STDO needs, on the same recorded states, nothing else."""
-    import pinocchio as pin
-
-    model, _ = load_model(scenario, "auto")
-    pin_model, data = model.pin_model, model.pin_model.createData()
-    zero = np.zeros(pin_model.nv)
-    m = len(states["q"])
-    args = [
-        tuple(np.ascontiguousarray(states[k][i % m]) for k in ("q", "q_d", "qd_d")) for i in range(min(n, m))
-    ]
-    crba, rnea = pin.crba, pin.rnea
-
-    def once(i: int) -> None:
-        q, q_d, qd_d = args[i % len(args)]
-        crba(pin_model, data, q)
-        rnea(pin_model, data, q_d, qd_d, zero)
-
-    for i in range(50):
-        once(i)
-    return _p(_time_calls(once, n))
-
-
 def _enabled_emulator(scenario: Scenario):
     """The scenario's emulator in this process, every drive in Operation enabled (CST) holding the
     arm at home, and the RxPDO that holds it."""
@@ -757,7 +755,7 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
     shm_sleep_run.pop("states")
     say("controller steps, round trips, floors ...")
     states = inproc.pop("states")
-    steps = controller_steps(scenario, states)
+    steps, pinocchio_floor = controller_steps_and_floor(scenario, states)
     zmq_run.pop("states")
     shm_run.pop("states")
     rtt = zmq_round_trip(scenario)
@@ -765,7 +763,7 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
     echo = zmq_echo()
     emulator_step, pybullet_floor = emulator_and_pybullet_floor(scenario)
     floors = {
-        "pinocchio_crba_rnea": pinocchio_floor(scenario, states),
+        "pinocchio_crba_rnea": pinocchio_floor,
         "pybullet_step_read": pybullet_floor,
         "zmq_echo": echo,
         "shm_echo": shm_echo(),
