@@ -53,9 +53,10 @@ NDO_ROWS = ("alpha", "c_prev", "c_now", "c_u", "ld")
 
 
 @_inline
-def _stdo_joint(qd, u, w, d, neg_h, c, a2_4, a_2, inv_h):
+def _stdo_joint(qd, u, w, d, g):
     """One joint of the implicit super-twisting step (observers.py gives the derivation):
-    returns (ŵ⁺, d̂⁺)."""
+    returns (ŵ⁺, d̂⁺); ``g`` the joint's column of the STDO_ROWS table."""
+    neg_h, c, a2_4, a_2, inv_h = g[0], g[1], g[2], g[3], g[4]
     b = (u + d) * neg_h + qd - w  # b = y − x − h (u + z)
     s = np.sign(b)
     m = abs(b) - c
@@ -71,14 +72,14 @@ def _stdo_joint(qd, u, w, d, neg_h, c, a2_4, a_2, inv_h):
 def stdo_update(qd, u, w_hat, d_hat, gains, w_out, d_out):
     """Super-twisting observer step for every joint: (ŵ, d̂) → (w_out, d_out); gains rows STDO_ROWS."""
     for i in range(qd.shape[0]):
-        w_out[i], d_out[i] = _stdo_joint(
-            qd[i], u[i], w_hat[i], d_hat[i], gains[0, i], gains[1, i], gains[2, i], gains[3, i], gains[4, i]
-        )
+        w_out[i], d_out[i] = _stdo_joint(qd[i], u[i], w_hat[i], d_hat[i], gains[:, i])
 
 
 @_inline
-def _ndo_joint(qd, u, z, qd_prev, alpha, c_prev, c_now, c_u, ld):
-    """One joint of the first-order NDO step (observers.py): returns (z⁺, d̂⁺)."""
+def _ndo_joint(qd, u, z, qd_prev, g):
+    """One joint of the first-order NDO step (observers.py): returns (z⁺, d̂⁺); ``g`` the joint's
+    column of the NDO_ROWS table."""
+    alpha, c_prev, c_now, c_u, ld = g[0], g[1], g[2], g[3], g[4]
     z_new = z * alpha + c_prev * qd_prev + c_now * qd + c_u * u
     return z_new, ld * qd + z_new
 
@@ -88,9 +89,7 @@ def ndo_update(qd, u, z, qd_prev, gains, z_out, d_out):
     """NDO step for every joint: z⁺ = ((α z + c_prev q̇_prev) + c_now q̇) + c_u u, d̂ = Ld q̇ + z⁺;
     gains rows NDO_ROWS."""
     for i in range(qd.shape[0]):
-        z_out[i], d_out[i] = _ndo_joint(
-            qd[i], u[i], z[i], qd_prev[i], gains[0, i], gains[1, i], gains[2, i], gains[3, i], gains[4, i]
-        )
+        z_out[i], d_out[i] = _ndo_joint(qd[i], u[i], z[i], qd_prev[i], gains[:, i])
 
 
 @_inline
@@ -112,17 +111,7 @@ def stdo_feedback(q, qd, q_d, qd_d, qdd_d, command, w_hat, d_hat, gains):
     of step k − delay, then this step's acceleration command with the new d̂ written over it.
     ``gains`` rows STDO_ROWS + (kq, kv)."""
     for i in range(q.shape[0]):
-        w_hat[i], d_hat[i] = _stdo_joint(
-            qd[i],
-            command[i],
-            w_hat[i],
-            d_hat[i],
-            gains[0, i],
-            gains[1, i],
-            gains[2, i],
-            gains[3, i],
-            gains[4, i],
-        )
+        w_hat[i], d_hat[i] = _stdo_joint(qd[i], command[i], w_hat[i], d_hat[i], gains[:, i])
         command[i] = _feedback_joint(
             q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
         )
@@ -134,17 +123,7 @@ def ndo_feedback(q, qd, q_d, qd_d, qdd_d, command, z, qd_prev, d_hat, gains):
     of step k − delay, then this step's acceleration command written over it. ``gains`` rows
     NDO_ROWS + (kp, kd)."""
     for i in range(q.shape[0]):
-        z[i], d_hat[i] = _ndo_joint(
-            qd[i],
-            command[i],
-            z[i],
-            qd_prev[i],
-            gains[0, i],
-            gains[1, i],
-            gains[2, i],
-            gains[3, i],
-            gains[4, i],
-        )
+        z[i], d_hat[i] = _ndo_joint(qd[i], command[i], z[i], qd_prev[i], gains[:, i])
         qd_prev[i] = qd[i]
         command[i] = _feedback_joint(
             q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
