@@ -261,7 +261,7 @@ class DriveEmulator:
             qd = plant.motor_qd
             ramp = np.clip(-self.quick_stop_gain_nms * qd, -self.max_torque_nm, self.max_torque_nm)
             torque[:] = np.where(self._stopping, ramp, torque)
-            self._stop_cycles = np.where(self._stopping, self._stop_cycles + 1, 0)
+            self._stop_cycles[self._stopping] += 1
             # Standstill, or the ramp's time is up (a joint under load may creep below the
             # threshold only slowly with a pure velocity loop): the brake takes over.
             done = self._stopping & ((np.abs(qd) < STANDSTILL_RAD_S) | (self._stop_cycles > self._stop_limit))
@@ -286,6 +286,7 @@ class DriveEmulator:
         self._enabled[:] = [d.torque_enabled for d in drives]
         self._stopping = np.array([d.stopping for d in drives], dtype=bool)
         self._any_stopping = bool(self._stopping.any())
+        self._stop_cycles[~self._stopping] = 0  # the next quick stop's ramp time starts from zero
         np.maximum(self._enabled, self._stopping, out=self._released)
         self._limit_permille[:] = [d.max_torque_permille for d in drives]
         self._busy = any(d.state == cia402.State.FAULT_REACTION_ACTIVE for d in drives)

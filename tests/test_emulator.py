@@ -157,6 +157,21 @@ def test_quick_stop_ramps_a_moving_joint(option, emulator, arm6_config, home_q):
         assert tx["statusword"][0] & 0x6F == 0x27 and not emulator.plant.braked[0]
 
 
+def test_a_second_quick_stop_gets_its_whole_ramp_time(emulator, arm6_config, home_q):
+    """The quick-stop ramp hands over to the brake after QUICK_STOP_TIMEOUT_S at the latest; that
+    time is counted from each quick stop's start. (It used to carry over from a completed ramp when
+    no other drive was stopping, so a second quick stop's limit came early.)"""
+    emulator.object_dictionary(0).write(cia402.QUICK_STOP_OPTION_CODE, 0, 6)  # stay in QSA
+    rx, tx, hold = spin_joint1(emulator, arm6_config, home_q)
+    rx["controlword"][0] = 0x02
+    for _ in range(300):
+        rx["target_torque"] = hold(emulator, tx)
+        tx = emulator.exchange(rx)
+    assert cia402.state_from_statusword(int(tx["statusword"][0])) == cia402.State.QUICK_STOP_ACTIVE
+    assert not emulator.drives[0].stopping  # the ramp is over: standstill, the brake holds
+    assert not emulator._stop_cycles.any()  # the next ramp's 1 s is its own
+
+
 def test_quick_stop_option_0_stops_torque_at_once(emulator, arm6_config, home_q):
     """Option 0: quick stop on a moving joint goes to SOD in the same cycle and the brake grabs."""
     emulator.object_dictionary(0).write(cia402.QUICK_STOP_OPTION_CODE, 0, 0)
