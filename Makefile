@@ -13,7 +13,8 @@ $(BIN)/hil: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	$(BIN)/python -c "import controller.kernels, drive_emulator.emulator, transport.scaling"  # compile the kernels once
+# compile the numba kernels once (later processes load them from __pycache__)
+	$(BIN)/python -c "import controller.kernels, drive_emulator.emulator, transport.scaling"
 	touch $(BIN)/hil
 
 # The paper's order: identify the arm first (rewrites the shipped model file), then compare.
