@@ -103,7 +103,7 @@ class RigidBodyModel:
         m = pin.crba(pin_model, data, q)
         n_hat = pin.rnea(pin_model, data, q_n, qd_n, self._zero)
         tau = np.empty(self._n)
-        kernels.nominal_torque(m, a, n_hat, qd_n, self.friction._inv_v, self.friction._table, tau)
+        kernels.nominal_torque(m, a, n_hat, qd_n, self.friction.inv_v, self.friction.table, tau)
         return tau, m, n_hat
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
