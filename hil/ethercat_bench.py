@@ -247,7 +247,15 @@ def bench_veth(
     result["rt_priority"] = rt_priority
     result["server"] = {
         k: stats.get(k, 0)
-        for k in ("frames", "malformed", "duplicates", "plant_steps", "skipped_ticks", "watchdog_trips")
+        for k in (
+            "frames",
+            "planned_frames",
+            "malformed",
+            "duplicates",
+            "plant_steps",
+            "skipped_ticks",
+            "watchdog_trips",
+        )
     }
     return result
 

@@ -732,6 +732,93 @@ def test_planned_logical_datagrams_answer_bit_identically_to_walking_the_fmmus()
     assert [i for i, (a, b) in enumerate(zip(*runs)) if a != b] == []
 
 
+def _soem_cycles(chain, clock, m: MiniMaster, replies: list, cycles: range) -> None:
+    """SOEM's process-data frame, once per 1 ms: the LRW of every drive's outputs and inputs and the
+    FRMW of the reference clock's system time (0x0910, read by the first ESC, written by the rest),
+    then what the server does after the reply (finish_frame; in real time the SYNC0 events and the
+    plant's tick)."""
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    adp, ado = fr.logical_address(0)
+    for k in cycles:
+        rx["controlword"] = 0x06 if k < 3 else 0x07 if k < 6 else 0x0F
+        rx["target_torque"] = (np.arange(N) + 1) * 10 * (k % 7)
+        m.idx = (m.idx + 2) & 0xFF
+        master_time = struct.pack("<Q", 10**9 + 10**6 * k)  # what SOEM last knew of the DC time
+        frame = fr.build_frame(
+            [
+                (Cmd.LRW, m.idx, adp, ado, rx.tobytes() + bytes(15 * N)),
+                (Cmd.FRMW, (m.idx + 1) & 0xFF, 0x1001, 0x0910, master_time),
+            ]
+        )
+        replies.append(chain.handle_frame(frame))
+        chain.finish_frame()
+        if clock == "realtime":
+            chain.now.t += 0.0005
+            if chain.next_sync0_s() <= chain.now.t:
+                chain.sync0_events()
+            chain.step_plant()
+            chain.poll()
+            chain.now.t += 0.0005
+        else:
+            chain.now.t += 0.001
+
+
+def _esc_state(chain) -> list:
+    """What a frame can change: every ESC's memory and clock, the plant, the counters."""
+    counters = {k: v for k, v in chain.stats.items() if k not in ("frame_plans", "planned_frames")}
+    return [
+        [bytes(esc.mem) for esc in chain.escs],
+        [(esc._clock_correction_ns, esc._wd_last, esc.outputs_fresh) for esc in chain.escs],
+        chain.emulator.cycle,
+        chain.emulator.plant.q.tobytes(),
+        counters,
+    ]
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_planned_frames_answer_and_act_bit_identically_to_walking_them(clock):
+    """A process-data frame planned whole (reads and working counters in the reply, the writes and
+    the DC time after it, chain.py) against every datagram walked: the same replies and the same
+    state after 120 cycles with SYNC0 (real time), faults (a slave out of OP, lost frames), a drive
+    taken to SAFE-OP and back and two station addresses swapped (the FRMW's reader moves)."""
+    from drive_emulator.faults import FaultLog, FaultSchedule, parse_faults
+
+    runs = []
+    for planned in (True, False):
+        em = make_emulator()
+        try:
+            specs = ["op_loss:joint=4,at=30c,for=5c", "frame_loss:rate=0.3,at=78c,for=12c,seed=3"]
+            schedule = FaultSchedule(parse_faults(specs, N, 0.001), em, FaultLog(None), transport="ethercat")
+            chain = EscChain(em, clock=clock, watchdog_timeout_s=1.0, now=FakeTime(), faults=schedule)
+            chain.planned = planned
+            m = _dc_op_master(chain, 1_000_000) if clock == "realtime" else MiniMaster(chain)
+            if clock == "lockstep":
+                m.bring_to_op()
+            replies: list = []
+            _soem_cycles(chain, clock, m, replies, range(70))
+            m.request_state(0x1003, SAFEOP)
+            _soem_cycles(chain, clock, m, replies, range(70, 75))
+            m.request_state(0x1003, OP)
+            m.request_state(0x1004, OP | 0x10)  # back from the injected SAFE-OP + ERROR, acknowledged
+            _soem_cycles(chain, clock, m, replies, range(75, 95))
+            for station in range(0x1001, 0x1001 + N):  # SYNC0 supervision may have tripped on the losses
+                m.request_state(station, OP | 0x10)
+            m.fpwr(0x1001, 0x0010, struct.pack("<H", 0x1099))  # the reference gives up its address
+            m.fpwr(0x1006, 0x0010, struct.pack("<H", 0x1001))  # and the last ESC takes it
+            _soem_cycles(chain, clock, m, replies, range(95, 120))
+            if planned:
+                assert chain.stats["planned_frames"] >= 60 and chain.stats["frame_plans"] >= 3
+            runs.append((replies, _esc_state(chain)))
+        finally:
+            em.close()
+    (planned_replies, planned_state), (walked_replies, walked_state) = runs
+    assert len(planned_replies) == 120 and sum(r is None for r in planned_replies) >= 2
+    assert [k for k, (a, b) in enumerate(zip(planned_replies, walked_replies)) if a != b] == []
+    for part, (a, b) in enumerate(zip(planned_state, walked_state)):
+        assert a == b, f"state part {part} differs"
+
+
 def test_ethercat_lockstep_pairs_the_observer_one_cycle_later():
     """The ESC answers with the inputs of the period before the frame's outputs act (chain.py): one
     cycle more than ZeroMQ lockstep, as many as a pipelined real-time cycle."""

@@ -57,7 +57,7 @@ from drive_emulator.ethercat.device import (
     io_dictionary,
     watchdog_ticks,
 )
-from drive_emulator.ethercat.esc import OP, PREOP, SAFEOP, Esc
+from drive_emulator.ethercat.esc import MEM_SIZE, OP, PREOP, PROCESS_RAM, REG_DC_SYSTIME, SAFEOP, Esc
 from drive_emulator.ethercat.frame import Cmd
 from drive_emulator.ethercat.sii import build_sii
 from drive_emulator.objects import ObjectDictionary
@@ -68,6 +68,28 @@ CLOCKS = ("lockstep", "realtime")
 DUPLICATE_WINDOW_S = 0.5
 MAX_PLANS = 64  # logical (address, length) pairs whose plans are kept; SOEM uses one or two
 WATCHDOG_CHECK_S = 0.001
+COUNTER_OF_CMD = {c.value: f"cmd:{c.name}" for c in Cmd}
+DC_TIME_BYTES = 8  # SOEM's FRMW of the reference clock's system time (0x0910) in a process-data frame
+
+
+@dataclasses.dataclass(slots=True)
+class FramePlan:
+    """A process-data frame planned whole (EscChain._plan_frame): the reply's reads and working
+    counters now, the writes once the reply is out (finish_frame), as an ESC answers from its
+    buffers at once and its drive takes the outputs between frames. Valid while nothing it was
+    built from changes (FMMU, SM, AL status, station address: the plan generation)."""
+
+    generation: int
+    length: int  # of the frame
+    headers: tuple  # (start, end, bytes): every header byte of the frame but the datagrams' indices
+    datagrams: list  # parsed from the first frame of this shape (only cmd and offsets are used)
+    counters: tuple  # a stats key per datagram
+    # per datagram: (wkc offset, counts the writes add, reads as (esc, ((sm or None, phys, end,
+    # start, stop in the frame), ...)): +1 per ESC that read), in datagram order
+    answers: tuple
+    # deferred, in datagram order: ("logical", ((esc, ((sm, phys, end, start, stop), ...)), ...)) or
+    # ("dc", ((esc, start, stop, from_reply), ...)): the DC time write of the ESCs the FRMW passes
+    writes: tuple
 
 
 class EscChain:
@@ -135,6 +157,8 @@ class EscChain:
         self.planned = True  # False: walk the FMMUs for every datagram (the reference path)
         self._plans: dict[tuple[int, int], tuple[list, list]] = {}
         self._plan_generation = 0
+        self._frame_plan: FramePlan | None = None  # the last process-data frame's (one shape at a time)
+        self._deferred: tuple | None = None  # (plan, request, reply, arrival): its writes, for finish_frame
         self._step_due = False  # lockstep: a plant step owed for the outputs of the last frame
         self._outputs_due = False  # realtime: the last frame's outputs still to hand to the drives
         self._fresh_outputs = False  # realtime: see take_fresh_outputs
@@ -280,7 +304,14 @@ class EscChain:
         the outputs the frame completed, with them; the inputs it samples go into SM3 for the next
         frame. Realtime: the outputs handed to the drives (emulator.set_outputs). The server calls
         this after sending the reply; handle_frame calls it first if nobody did, and step_plant
-        and poll too, so the order is the same either way."""
+        and poll too, so the order is the same either way. A planned frame's writes come first."""
+        if self._deferred is not None:
+            deferred, self._deferred = self._deferred, None
+            try:
+                self._finish_planned(*deferred)
+            except Exception:  # as handle_frame: one frame must not take the server down
+                self.stats["errors"] += 1
+                log.exception("a planned frame's writes failed")
         if self._step_due:
             self._step_due = False
             self._set_inputs(self.emulator.exchange(self._rx_records()))
@@ -295,15 +326,21 @@ class EscChain:
         the chain's clock); default now."""
         self.finish_frame()
         self.stats["frames"] += 1
-        if fr.ethertype(frame) != fr.ETHERTYPE_ECAT:
-            self.stats["foreign"] += 1
-            return None
-        try:
-            datagrams = fr.parse_frame(frame)
-        except fr.MalformedFrame as error:
-            self.stats["malformed"] += 1
-            self.stats[f"malformed:{error.reason}"] += 1
-            return None
+        plan = self._frame_plan
+        if plan is not None and not self._same_shape(plan, frame):
+            plan = None
+        if plan is not None:  # the same headers as a frame that parsed: the same datagrams
+            datagrams = plan.datagrams
+        else:
+            if fr.ethertype(frame) != fr.ETHERTYPE_ECAT:
+                self.stats["foreign"] += 1
+                return None
+            try:
+                datagrams = fr.parse_frame(frame)
+            except fr.MalformedFrame as error:
+                self.stats["malformed"] += 1
+                self.stats[f"malformed:{error.reason}"] += 1
+                return None
         request = bytes(frame)
         self.reply_delay_s = 0.0
         if self.faults is not None and self._injected_loss(datagrams):
@@ -313,7 +350,7 @@ class EscChain:
         if request == self._last_request and now - self._last_time < DUPLICATE_WINDOW_S:
             self.stats["duplicates"] += 1
             return self._last_reply
-        if any(d.circulating for d in datagrams):
+        if plan is None and any(d.circulating for d in datagrams):
             self.stats["malformed"] += 1
             self.stats["malformed:circulating"] += 1
             return None
@@ -322,21 +359,166 @@ class EscChain:
         for esc in self.escs:  # one arrival time per frame: the ESCs' clocks see it pass at once
             esc.frame_time_s = now
         try:
-            for d in datagrams:
-                fresh |= self._datagram(d, buf)
-            self.poll(now)
-            if fresh and self.clock == "realtime":
-                self._outputs_due = True  # handed to the drives after the reply (finish_frame)
-                self._fresh_outputs = True
+            if plan is not None and plan.generation != self._plan_generation:
+                plan = None  # a fault just changed what it was built from
+            if plan is None and self.planned:
+                plan = self._plan_frame(datagrams, len(frame), request)
+                if plan is not None:  # one shape at a time; other frames (mailbox, state) do not evict it
+                    self._frame_plan = plan
+            if plan is not None:
+                self._answer(plan, buf)
+            else:
+                for d in datagrams:
+                    fresh |= self._datagram(d, buf)
+                self.poll(now)
+                if fresh and self.clock == "realtime":
+                    self._outputs_due = True  # handed to the drives after the reply (finish_frame)
+                    self._fresh_outputs = True
         except Exception:  # never let one frame take the server down
             self.stats["errors"] += 1
             log.exception("frame processing failed; frame dropped")
             return None
         buf[6:12] = fr.REPLY_SRC_MAC
         reply = bytes(buf)
+        if plan is not None:
+            self._deferred = (plan, request, reply, now)
         self._last_request, self._last_reply, self._last_time = request, reply, now
         self.stats["replies"] += 1
         return reply
+
+    # -- planned frames ---------------------------------------------------------------------------
+    @staticmethod
+    def _same_shape(plan: FramePlan, frame) -> bool:
+        if len(frame) != plan.length:
+            return False
+        for start, end, expected in plan.headers:
+            if frame[start:end] != expected:
+                return False
+        return True
+
+    def _plan_frame(self, datagrams, length: int, request: bytes) -> FramePlan | None:
+        """A plan for a frame of process data: logical datagrams whose writes all go to the output
+        SMs and whose reads all come from other SMs, and the FRMW of the DC time read by one ESC.
+        None for any other frame (it is walked datagram by datagram)."""
+        answers, writes = [], []
+        headers = [(12, 16, request[12:16])]  # EtherType and EtherCAT header
+        for d in datagrams:
+            headers.append((d.offset, d.offset + 1, request[d.offset : d.offset + 1]))  # cmd
+            headers.append((d.offset + 2, d.offset + 10, request[d.offset + 2 : d.offset + 10]))
+            start, stop = d.data_offset, d.data_offset + d.length
+            if d.cmd in fr.LOGICAL:
+                planned = self._plan_logical(d, start)
+                if planned is None:
+                    return None
+                added, reads, logical_writes = planned
+                answers.append((d.wkc_offset, added, reads))
+                if logical_writes:
+                    writes.append(("logical", logical_writes))
+            elif d.cmd == Cmd.FRMW and d.ado == REG_DC_SYSTIME and d.length == DC_TIME_BYTES:
+                readers = [esc for esc in self.escs if esc.addressed_by(d.adp)]
+                if len(readers) != 1:
+                    return None
+                reader = readers[0]
+                reads = ((reader, ((None, REG_DC_SYSTIME, REG_DC_SYSTIME + DC_TIME_BYTES, start, stop),)),)
+                answers.append((d.wkc_offset, len(self.escs) - 1, reads))
+                # ESCs before the reader write what the master sent, those after it the reference time
+                dc = tuple(
+                    (esc, start, stop, esc.position > reader.position)
+                    for esc in self.escs
+                    if esc is not reader
+                )
+                writes.append(("dc", dc))
+            else:
+                return None
+        self.stats["frame_plans"] += 1
+        return FramePlan(
+            self._plan_generation,
+            length,
+            tuple(headers),
+            datagrams,
+            tuple(COUNTER_OF_CMD[d.cmd] for d in datagrams),
+            tuple(answers),
+            tuple(writes),
+        )
+
+    def _plan_logical(self, d: fr.Datagram, start: int):
+        """(counts the writes add, reads, writes) of one logical datagram, or None if a write would
+        not go to an output SM of an ESC in OP or a read would not come from another SM."""
+        write_plan, read_plan = self._plan(d.logical, d.length)
+        added, writes, written = 0, [], []
+        if d.cmd != Cmd.LRD:
+            inc = 2 if d.cmd == Cmd.LRW else 1
+            for esc, pieces in write_plan:
+                resolved = []
+                for phys, s, e in pieces:
+                    end = phys + e - s
+                    sm = esc.sm_at(phys, end) if end <= MEM_SIZE and phys >= PROCESS_RAM else None
+                    if sm is None or sm[3] & 0x0F != 0x04 or esc.state != OP:
+                        return None  # registers, a mailbox, an input SM or no SM: walked
+                    resolved.append((sm, phys, end, start + s, start + e))
+                    written.append((esc, phys, end))
+                if resolved:
+                    added += inc
+                writes.append((esc, tuple(resolved)))
+        reads = []
+        if d.cmd != Cmd.LWR:
+            for esc, pieces in read_plan:
+                resolved = []
+                for phys, s, e in pieces:
+                    end = phys + e - s
+                    sm = esc.sm_at(phys, end) if end <= MEM_SIZE and phys >= PROCESS_RAM else None
+                    if sm is None or sm[3] & 0x0F != 0x00:
+                        return None  # only the input SMs, which no write of the frame touches
+                    if any(w is esc and phys < w_end and w_phys < end for w, w_phys, w_end in written):
+                        return None
+                    resolved.append((sm, phys, end, start + s, start + e))
+                reads.append((esc, tuple(resolved)))
+        return added, tuple(reads), tuple(writes)
+
+    def _answer(self, plan: FramePlan, buf: bytearray) -> None:
+        """A planned frame's reply: reads into `buf` and working counters (the writes: finish_frame)."""
+        stats = self.stats
+        for key in plan.counters:
+            stats[key] += 1
+        for wkc_offset, added, reads in plan.answers:
+            wkc = (buf[wkc_offset] | buf[wkc_offset + 1] << 8) + added
+            for esc, pieces in reads:
+                hit = False
+                for sm, phys, end, s, e in pieces:
+                    data = esc.read(phys, end - phys) if sm is None else esc._sm_read(sm, phys, end)
+                    if data is not None:
+                        buf[s:e] = data
+                        hit = True
+                if hit:
+                    wkc += 1
+            wkc &= 0xFFFF
+            buf[wkc_offset] = wkc & 0xFF
+            buf[wkc_offset + 1] = wkc >> 8
+        stats["planned_frames"] += 1
+
+    def _finish_planned(self, plan: FramePlan, request: bytes, reply: bytes, now: float) -> None:
+        """A planned frame's writes, in datagram order, and what the general path does after them."""
+        fresh = False
+        for kind, ops in plan.writes:
+            if kind == "logical":
+                for esc, pieces in ops:
+                    esc.outputs_fresh = False
+                    for sm, phys, end, s, e in pieces:
+                        esc._sm_write(sm, phys, end, request[s:e])
+                    fresh |= esc.outputs_fresh
+            else:
+                for esc, s, e, from_reply in ops:
+                    esc._dc_write(
+                        REG_DC_SYSTIME,
+                        REG_DC_SYSTIME + DC_TIME_BYTES,
+                        (reply if from_reply else request)[s:e],
+                    )
+        if fresh and self.clock == "lockstep":
+            self._step_due = True
+        self.poll(now)
+        if fresh and self.clock == "realtime":
+            self._outputs_due = True
+            self._fresh_outputs = True
 
     def _injected_loss(self, datagrams) -> bool:
         """Count the session's cycles (one per process-data frame) and ask the schedule whether
@@ -364,7 +546,7 @@ class EscChain:
         cmd, off, n = d.cmd, d.data_offset, d.length
         wkc = buf[d.wkc_offset] | buf[d.wkc_offset + 1] << 8
         fresh = False
-        self.stats[f"cmd:{Cmd(cmd).name}"] += 1
+        self.stats[COUNTER_OF_CMD[cmd]] += 1
         if cmd == Cmd.NOP:
             return False
         if cmd in fr.LOGICAL:

@@ -531,9 +531,9 @@ class Esc:
         if addr < REG_DC_CYCLE0 and end > REG_DC_SYSTIME:
             self._refresh_dc(addr, end)
         if end > PROCESS_RAM:
-            for sm in self._sms():
-                if _overlaps(addr, end, sm[1], sm[2]):
-                    return self._sm_read(sm, addr, end)
+            sm = self.sm_at(addr, end)
+            if sm is not None:
+                return self._sm_read(sm, addr, end)
         return bytes(self.mem[addr:end])
 
     def write(self, addr: int, data) -> bool:
@@ -546,11 +546,19 @@ class Esc:
                 return False  # an access spanning registers and RAM: not modelled
             self._write_registers(addr, end, data)
             return True
-        for sm in self._sms():
-            if _overlaps(addr, end, sm[1], sm[2]):
-                return self._sm_write(sm, addr, end, data)
+        sm = self.sm_at(addr, end)
+        if sm is not None:
+            return self._sm_write(sm, addr, end, data)
         self.mem[addr:end] = data
         return True
+
+    def sm_at(self, addr: int, end: int):
+        """The first enabled SM that [addr, end) overlaps, as (n, start, end, control); None if none:
+        the one a process-RAM access goes through."""
+        for sm in self._sms():
+            if addr < sm[2] and sm[1] < end:
+                return sm
+        return None
 
     def _sm_read(self, sm, addr: int, end: int) -> bytes | None:
         n, start, stop, control = sm
@@ -646,6 +654,10 @@ class Esc:
                     mem[addr + i] = old[i]
         else:
             mem[addr:end] = data
+        if _overlaps(addr, end, REG_STATION, REG_ALIAS + 2) or _overlaps(
+            addr, end, REG_DL_CONTROL + 3, REG_DL_CONTROL + 4
+        ):
+            self.on_mapping()  # a planned frame (chain.py) names the ESC a configured address reaches
         if _overlaps(addr, end, REG_FMMU, REG_FMMU + 16 * N_FMMU):
             self._fmmu_cache = None
             self.on_mapping()
