@@ -4,7 +4,9 @@ deadlines against whatever serves the other end of `ifname` (the emulator on a v
     bench_lrw("hilm0", n_drives=6, seconds=10)       # emulator already serving the peer
     bench_veth(n_drives=6, seconds=10, clock="lockstep")  # creates veth + server, root only
 
-Round trip = send_processdata() + receive_processdata() wall time, in µs. Overrun = a cycle whose
+Round trip = from send_processdata() to the end of receive_processdata(), in µs (the frame on the
+wire and in the slaves, as the echo below); the exchange = the same with the process image packed
+and unpacked on the master (EthercatLink.exchange), reported beside it. Overrun = a cycle whose
 exchange ended after the next 1 ms deadline (that deadline is then skipped, not caught up).
 
 The floor, in the same run and over the same veth pair once the emulator has stopped: a bare
@@ -193,13 +195,19 @@ def bench_lrw(
     rx = pdo.rx_image(n_drives)
     rx["mode"] = cia402.MODE_CST
     wkc_errors = 0
+    n_max = int(seconds / period_s) + 1
+    frame_us = np.empty(n_max)
+    frames = 0
 
     def exchange():
-        nonlocal wkc_errors
+        nonlocal wkc_errors, frames
         try:
             link.exchange(rx)
         except LinkError:
             wkc_errors += 1
+        if frames < n_max:
+            frame_us[frames] = link.round_trip_ns / 1e3
+            frames += 1
 
     # Real-time set-up first: it takes longer than the drives' 100 ms SM watchdog (gc, mlockall),
     # which runs from the first frame in OP (before, every cycle of the bench was a WKC error).
@@ -210,13 +218,16 @@ def bench_lrw(
         finally:
             link.close()
     count = len(r)
+    f = frame_us[:frames]
     return {
         "n_drives": n_drives,
         "cycles": count,
         "seconds": seconds,
-        "rtt_p50_us": float(np.percentile(r, 50)) if count else None,
-        "rtt_p99_us": float(np.percentile(r, 99)) if count else None,
-        "rtt_max_us": float(r.max()) if count else None,
+        "rtt_p50_us": float(np.percentile(f, 50)) if frames else None,
+        "rtt_p99_us": float(np.percentile(f, 99)) if frames else None,
+        "rtt_max_us": float(f.max()) if frames else None,
+        "exchange_p50_us": float(np.percentile(r, 50)) if count else None,
+        "exchange_p99_us": float(np.percentile(r, 99)) if count else None,
         "wake_lateness_p99_us": float(np.percentile(lateness, 99)) if count else None,
         "overruns": overruns,
         "skipped_deadlines": skipped,
@@ -268,7 +279,9 @@ def format_result(e: dict) -> str:
     """The one-line report of bench_veth (hil bench --transport ethercat)."""
     line = (
         f"EtherCAT LRW, {e['n_drives']} drives on a veth pair, clock {e['clock']}: {e['cycles']} cycles, "
-        f"round trip p50 {e['rtt_p50_us']:.1f} µs, p99 {e['rtt_p99_us']:.1f} µs, max {e['rtt_max_us']:.0f} µs; "
+        f"round trip p50 {e['rtt_p50_us']:.1f} µs, p99 {e['rtt_p99_us']:.1f} µs, max {e['rtt_max_us']:.0f} µs "
+        f"(with the process image packed and unpacked: p50 {e['exchange_p50_us']:.1f} µs, "
+        f"p99 {e['exchange_p99_us']:.1f} µs); "
         f"wake lateness p99 {e['wake_lateness_p99_us']:.1f} µs; 1 kHz overruns {e['overruns']} "
         f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
         f"WKC errors {e['wkc_errors']}"

@@ -182,6 +182,10 @@ class EthercatLink:
         self.expected_wkc = 0
         self.cycles = 0
         self.wkc_errors = 0
+        # the last frame's time on the wire and in the slaves: send_processdata() to the end of
+        # receive_processdata(), without the process image's packing on either side
+        self.round_trip_ns = 0
+        self._sent_ns = 0
         self.al_state_reads = 0  # AL state reads after a short working counter (one per burst)
         # Per drive, what the last frame says of the AL status (0x0130, 0 = not known) and AL status
         # code (0x0134): transport/link.py
@@ -679,7 +683,9 @@ class EthercatLink:
     def _write_outputs(self, rx: np.ndarray) -> None:
         slaves = self._open_master().slaves
         if self._default_image:  # the mapping is transport/pdo.py's record: bytes as they are
-            raw = np.ascontiguousarray(rx, dtype=pdo.RXPDO).tobytes()
+            raw = (
+                rx.tobytes() if rx.dtype == pdo.RXPDO else np.ascontiguousarray(rx, dtype=pdo.RXPDO).tobytes()
+            )
             for i, s in enumerate(slaves):
                 s.output = raw[i * RX_SIZE : (i + 1) * RX_SIZE]
             return
@@ -694,7 +700,9 @@ class EthercatLink:
     def _read_inputs(self) -> np.ndarray:
         slaves = self._open_master().slaves
         if self._default_image:
-            return np.frombuffer(b"".join(s.input for s in slaves), dtype=pdo.TXPDO).copy()
+            return np.frombuffer(
+                b"".join(s.input for s in slaves), dtype=pdo.TXPDO
+            )  # read-only, as parse_image
         tx = pdo.tx_image(self.n_drives)
         for d, position in enumerate(self.drive_positions):
             lay = self._layout(self.tx_layouts, d)
@@ -725,6 +733,7 @@ class EthercatLink:
             rx = rx.copy()
             rx["controlword"] = cia402.CONTROLWORD_FOR[cia402.Command.QUICK_STOP]
         self._write_outputs(rx)
+        self._sent_ns = time.monotonic_ns()
         self.master.send_processdata(release_gil=self.release_gil)
 
     def _check_estop(self) -> None:
@@ -745,6 +754,7 @@ class EthercatLink:
         ``al_state`` / ``al_status_code`` follow (transport/link.py): OP on a full working counter,
         read from the slaves at the first short one of a burst of misses."""
         wkc = self._open_master().receive_processdata(self.receive_timeout_us, release_gil=self.release_gil)
+        self.round_trip_ns = time.monotonic_ns() - self._sent_ns
         self.cycles += 1
         if wkc != self.expected_wkc:
             self.wkc_errors += 1
