@@ -290,6 +290,103 @@ def test_fuzz_esc_frames(ecat, errors, inputs):
     count("esc frames", len(inputs), _ecat_started)
 
 
+_pair_started: list = []
+
+
+@pytest.fixture(scope="module")
+def ecat_pair():
+    """Two chains in OP fed the same frames: one plans process-data frames whole (chain.py), the
+    other walks every datagram (the reference)."""
+    from test_ethercat_units import FakeTime, MiniMaster
+
+    pair = []
+    for planned in (True, False):
+        emulator = make_emulator()
+        clock = FakeTime()
+        chain = EscChain(emulator, watchdog_timeout_s=1.0, now=clock)
+        chain.planned = planned
+        MiniMaster(chain).bring_to_op()
+        pair.append((emulator, chain, clock))
+    yield pair
+    for emulator, _, _ in pair:
+        emulator.close()
+
+
+def _soem_frame(torque_permille: int) -> bytes:
+    """SOEM's process-data frame: the LRW of every drive's outputs and inputs, the FRMW of the DC time."""
+    rx = pdo.rx_image(N)
+    rx["mode"] = cia402.MODE_CST
+    rx["controlword"] = 0x0F
+    rx["target_torque"] = torque_permille
+    adp, ado = fr.logical_address(0)
+    return fr.build_frame(
+        [(Cmd.LRW, 1, adp, ado, rx.tobytes() + bytes(15 * N)), (Cmd.FRMW, 2, 0x1001, 0x0910, bytes(8))]
+    )
+
+
+@st.composite
+def process_data_frames(draw):
+    """Frames a plan could take: logical datagrams over the mapped range and the FRMW of the DC
+    time (one or two, from any station), or an FMMU rewritten in OP (the plans must follow it)."""
+    if draw(st.integers(0, 4)) == 0:
+        n = draw(st.integers(0, N - 1))
+        fmmu = struct.pack(
+            "<IHBBHBBBxxx",
+            draw(st.integers(0, 160)),  # logical start
+            draw(st.sampled_from([1, 7, 15, 24, 130])),  # length (130 from SM2 reaches into SM3)
+            0,
+            7,
+            draw(st.sampled_from([0x1100, 0x1180, 0x1104, 0x117C, 0x1000])),  # physical start
+            0,
+            draw(st.sampled_from([1, 2, 3])),  # read, write, both
+            1,
+        )
+        return fr.build_frame([(Cmd.FPWR, 1, 0x1001 + n, 0x0600 + 16 * draw(st.integers(0, 2)), fmmu)])
+    specs = []
+    for i in range(draw(st.integers(1, 3))):
+        if draw(st.integers(0, 3)) == 0:
+            station = draw(st.sampled_from([0x1001, 0x1003, 0x1006, 0x2000]))
+            specs.append((Cmd.FRMW, i, station, 0x0910, draw(st.binary(min_size=8, max_size=8))))
+        else:
+            adp, ado = fr.logical_address(draw(st.integers(0, 150)))
+            cmd = draw(st.sampled_from([Cmd.LRW, Cmd.LRD, Cmd.LWR]))
+            specs.append((cmd, i, adp, ado, draw(st.binary(min_size=1, max_size=140))))
+    return fr.build_frame(specs)
+
+
+@given(st.lists(st.one_of(frames(), process_data_frames(), st.integers(-100, 100)), min_size=1, max_size=8))
+def test_fuzz_planned_frames_answer_and_act_as_walked_ones(ecat_pair, errors, inputs):
+    """Fuzzed frames among SOEM's process-data frames (an integer: one of those, with that torque)
+    and frames built to be planned: the planning chain answers every frame as the walking one and
+    ends in the same state."""
+    from test_ethercat_units import MiniMaster
+
+    if any(esc.state != 8 for _, chain, _ in ecat_pair for esc in chain.escs):
+        for _, chain, _ in ecat_pair:  # a fuzzed frame took a slave out of OP: both back, alike
+            master = MiniMaster(chain)
+            master.one(Cmd.BWR, 0, 0x0120, struct.pack("<H", 0x11))
+            master.one(Cmd.BWR, 0, 0x0600, bytes(16 * 16))
+            master.one(Cmd.BWR, 0, 0x0800, bytes(8 * 8))
+            master.one(Cmd.BWR, 0, 0x0100, struct.pack("<I", 0x00000001))
+            master.one(Cmd.BWR, 0, 0x0010, bytes(2))
+            master.bring_to_op()
+    for item in inputs:
+        frame = _soem_frame(item) if isinstance(item, int) else item
+        replies = []
+        for _, chain, clock in ecat_pair:
+            clock.t += 0.001
+            replies.append(chain.handle_frame(frame))
+            chain.finish_frame()
+        assert replies[0] == replies[1]
+    states = [
+        ([bytes(esc.mem) for esc in chain.escs], emulator.cycle, emulator.plant.q.tobytes())
+        for emulator, chain, _ in ecat_pair
+    ]
+    assert states[0] == states[1]
+    assert not errors.records, errors.records[0].getMessage()
+    count("planned and walked frames", len(inputs), _pair_started)
+
+
 # -- mailbox and CoE ----------------------------------------------------------------------------------
 def _od_indices(od):
     return sorted({(e.index, e.subindex) for e in od})

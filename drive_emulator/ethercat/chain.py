@@ -401,20 +401,28 @@ class EscChain:
         SMs and whose reads all come from other SMs, and the FRMW of the DC time read by one ESC.
         None for any other frame (it is walked datagram by datagram)."""
         answers, writes = [], []
+        written: list = []  # (esc, start, end) of every write the frame defers: no read may see one
         headers = [(12, 16, request[12:16])]  # EtherType and EtherCAT header
         for d in datagrams:
             headers.append((d.offset, d.offset + 1, request[d.offset : d.offset + 1]))  # cmd
             headers.append((d.offset + 2, d.offset + 10, request[d.offset + 2 : d.offset + 10]))
             start, stop = d.data_offset, d.data_offset + d.length
             if d.cmd in fr.LOGICAL:
-                planned = self._plan_logical(d, start)
+                planned = self._plan_logical(d, start, written)
                 if planned is None:
                     return None
                 added, reads, logical_writes = planned
                 answers.append((d.wkc_offset, added, reads))
                 if logical_writes:
                     writes.append(("logical", logical_writes))
-            elif d.cmd == Cmd.FRMW and d.ado == REG_DC_SYSTIME and d.length == DC_TIME_BYTES:
+            elif (
+                d.cmd == Cmd.FRMW
+                and d.ado == REG_DC_SYSTIME
+                and d.length == DC_TIME_BYTES
+                and not any(
+                    kind == "dc" for kind, _ in writes
+                )  # a second would read a clock the first steers
+            ):
                 readers = [esc for esc in self.escs if esc.addressed_by(d.adp)]
                 if len(readers) != 1:
                     return None
@@ -441,11 +449,11 @@ class EscChain:
             tuple(writes),
         )
 
-    def _plan_logical(self, d: fr.Datagram, start: int):
+    def _plan_logical(self, d: fr.Datagram, start: int, written: list):
         """(counts the writes add, reads, writes) of one logical datagram, or None if a write would
         not go to an output SM of an ESC in OP or a read would not come from another SM."""
         write_plan, read_plan = self._plan(d.logical, d.length)
-        added, writes, written = 0, [], []
+        added, writes = 0, []
         if d.cmd != Cmd.LRD:
             inc = 2 if d.cmd == Cmd.LRW else 1
             for esc, pieces in write_plan:
