@@ -24,7 +24,11 @@ within microseconds):
   (0x0990 + k × 0x09A0 on its own system time; the server calls sync0_events when one is due) and
   supervises them (esc.py: 0x1C32:0B/:0C/:20, SAFE-OP + 0x001A when outputs keep missing SYNC0).
 Which bytes of a logical datagram belong to which ESC's FMMUs is planned once per (address, length)
-and mapping (_plan); an ESC drops the plans when an FMMU or SM register or its AL status changes.
+and mapping (_plan); an ESC drops the plans when an FMMU or SM register, its station address or its
+AL status changes. A process-data frame (logical datagrams between the SMs, and the FRMW of the DC
+time) is planned whole (FramePlan): its reply takes the reads and working counters only, and its
+writes follow in finish_frame, bit for bit as walking it would (tests/test_ethercat_units.py and a
+differential fuzz target hold the two paths to each other).
 A drive not in OP gets zero outputs (controlword 0: disable voltage). When the SM watchdog trips,
 emulator.communication_lost() is called once per loss of communication.
 
