@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 from drive_emulator.ethercat import frame as fr
 from drive_emulator.ethercat.chain import EscChain
 from drive_emulator.ethercat.coe import CoeServer
-from drive_emulator.ethercat.esc import PREOP
+from drive_emulator.ethercat.esc import OP, PREOP
 from drive_emulator.ethercat.frame import Cmd
 from drive_emulator.ethercat.testing import LONG_STRING, LONG_STRING_INDEX, make_emulator
 from transport import cia402, messages, pdo
@@ -177,18 +177,24 @@ def ecat():
     master = MiniMaster(chain)
 
     def bring_up():
-        master.one(Cmd.BWR, 0, 0x0120, struct.pack("<H", 0x11))  # INIT + acknowledge, every slave
-        master.one(Cmd.BWR, 0, 0x0600, bytes(16 * 16))  # FMMUs cleared
-        master.one(Cmd.BWR, 0, 0x0800, bytes(8 * 8))  # SMs cleared
-        master.one(Cmd.BWR, 0, 0x0400, struct.pack("<H", 2498))  # watchdog divider as at power-on
-        master.one(Cmd.BWR, 0, 0x0420, struct.pack("<H", 10000))  # SM watchdog 1 s (lockstep)
-        master.one(Cmd.BWR, 0, 0x0500, bytes(2))  # EEPROM interface to the master
-        master.one(Cmd.BWR, 0, 0x0100, struct.pack("<I", 0x00000001))  # DL control as at power-on
-        master.bring_to_op()
+        _back_to_op(master)
 
     bring_up()
     yield chain, master, bring_up
     emulator.close()
+
+
+def _back_to_op(master) -> None:
+    """Every slave from whatever fuzzed frames left to OP, through INIT with the registers a
+    fuzzed frame may have changed put back."""
+    master.one(Cmd.BWR, 0, 0x0120, struct.pack("<H", 0x11))  # INIT + acknowledge, every slave
+    master.one(Cmd.BWR, 0, 0x0600, bytes(16 * 16))  # FMMUs cleared
+    master.one(Cmd.BWR, 0, 0x0800, bytes(8 * 8))  # SMs cleared
+    master.one(Cmd.BWR, 0, 0x0400, struct.pack("<H", 2498))  # watchdog divider as at power-on
+    master.one(Cmd.BWR, 0, 0x0420, struct.pack("<H", 10000))  # SM watchdog 1 s (lockstep)
+    master.one(Cmd.BWR, 0, 0x0500, bytes(2))  # EEPROM interface to the master
+    master.one(Cmd.BWR, 0, 0x0100, struct.pack("<I", 0x00000001))  # DL control as at power-on
+    master.bring_to_op()
 
 
 def datagram_specs():
@@ -361,15 +367,9 @@ def test_fuzz_planned_frames_answer_and_act_as_walked_ones(ecat_pair, errors, in
     ends in the same state."""
     from test_ethercat_units import MiniMaster
 
-    if any(esc.state != 8 for _, chain, _ in ecat_pair for esc in chain.escs):
+    if any(esc.state != OP for _, chain, _ in ecat_pair for esc in chain.escs):
         for _, chain, _ in ecat_pair:  # a fuzzed frame took a slave out of OP: both back, alike
-            master = MiniMaster(chain)
-            master.one(Cmd.BWR, 0, 0x0120, struct.pack("<H", 0x11))
-            master.one(Cmd.BWR, 0, 0x0600, bytes(16 * 16))
-            master.one(Cmd.BWR, 0, 0x0800, bytes(8 * 8))
-            master.one(Cmd.BWR, 0, 0x0100, struct.pack("<I", 0x00000001))
-            master.one(Cmd.BWR, 0, 0x0010, bytes(2))
-            master.bring_to_op()
+            _back_to_op(MiniMaster(chain))
     for item in inputs:
         frame = _soem_frame(item) if isinstance(item, int) else item
         replies = []
