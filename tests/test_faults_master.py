@@ -91,12 +91,15 @@ def gone(pid: int, timeout_s: float) -> bool:
     return False
 
 
-def cycles_logged(path: Path, at_least: int, timeout_s: float = 60.0) -> None:
-    """Wait until the run is cycling (its log has grown past the header)."""
+def cycles_logged(path: Path, at_least: int, timeout_s: float = 60.0, run=None) -> bool:
+    """Wait until the run is cycling (its log has grown past the header); False if `run` (the
+    hil run process) ended first."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if path.exists() and path.stat().st_size > 4096 + at_least * record_dtype(N).itemsize:
-            return
+            return True
+        if run is not None and run.poll() is not None:
+            return False
         time.sleep(0.05)
     raise AssertionError("the run did not start cycling")
 
@@ -209,10 +212,13 @@ def test_a_master_that_misses_its_deadlines_stops_the_drives_with_exit_5(tmp_pat
     log = tmp_path / "rt.cyclelog"
     config = short_config(tmp_path, extra=extra, seconds=8.0, base=GENTLE)
     run = hil("run", config, *REALTIME, "--log", log)
-    cycles_logged(log, 300)
-    os.kill(run.pid, signal.SIGSTOP)
-    time.sleep(0.08)
-    os.kill(run.pid, signal.SIGCONT)
+    # On a loaded machine the load's own skipped ticks may reach the limit before 300 cycles (CI
+    # saw a run end at cycle 340 with 298 records, 43 ticks skipped): the same supervisor, the same
+    # exit, checked the same way below.
+    if cycles_logged(log, 300, run=run):
+        os.kill(run.pid, signal.SIGSTOP)
+        time.sleep(0.08)
+        os.kill(run.pid, signal.SIGCONT)
     code = run.wait(60)
     stderr = run.stderr.read()
     assert code == 5, stderr
