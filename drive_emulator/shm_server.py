@@ -8,6 +8,14 @@ retransmissions to recognise). Real time: the plant steps on the server's deadli
 data latch the outputs and are answered at once with the latest inputs. The watchdogs are the
 ZeroMQ server's (lockstep_watchdog_timeout_s, watchdog_timeout_s).
 
+Faults (drive_emulator/faults.py) are the ZeroMQ server's, through the same process-data path
+(EmulatorService.process_data): a lost frame or message is taken and never answered; a delayed
+reply is published when it is due, from the serving loop (one reply waits at a time: a newer one
+replaces it, the master would drop the older as stale); a stall stops the server, as it stops the
+ZeroMQ one, and the master's latest request waiting in the slot is served right after it (over
+ZeroMQ every queued one is); op_loss answers with a short working counter and the slaves out of
+OP. The session's cycles are the link's, carried by each request.
+
 The segment file is created at start and removed at stop; a stale one left by a dead server is
 replaced, a live server's is refused.
 """
@@ -21,6 +29,7 @@ import time
 import numpy as np
 
 from drive_emulator.emulator import DriveEmulator
+from drive_emulator.faults import FaultSchedule
 from drive_emulator.zmq_server import EmulatorService
 from hilbase.errors import ConfigError
 from transport import messages, pdo
@@ -28,6 +37,7 @@ from transport.shm_link import (
     DEFAULT_SPIN_US,
     KIND_MESSAGE,
     KIND_PDO,
+    KIND_PDO_SHORT,
     MAGIC,
     REP_OFFSET,
     REQ_OFFSET,
@@ -43,9 +53,13 @@ from transport.shm_link import (
     W_REP_KIND,
     W_REP_LEN,
     W_REP_SEQ,
+    W_REP_WKC,
+    W_REQ_CYCLE_HI,
+    W_REQ_CYCLE_LO,
     W_REQ_KIND,
     W_REQ_LEN,
     W_REQ_SEQ,
+    W_REQ_WRITING,
     W_SERVER_PID,
     W_SERVER_WAITING,
     W_VERSION,
@@ -55,6 +69,8 @@ from transport.shm_link import (
 
 log = logging.getLogger("hil.emulator")
 LOCKSTEP_POLL_S = 0.01  # the watchdog's resolution while no request comes
+TAKE_TRIES = 100  # tries at a request slot being rewritten before the loop goes round (and back)
+TAKE_RETRY_S = 1e-4
 
 
 def _pid_alive(pid: int) -> bool:
@@ -97,8 +113,9 @@ class ShmServer(EmulatorService):
         endpoint: str,
         clock: str = "lockstep",
         spin_us: float = DEFAULT_SPIN_US,
+        faults: FaultSchedule | None = None,
     ):
-        super().__init__(emulator, clock)
+        super().__init__(emulator, clock, faults)
         if not spin_us >= 0:
             raise ValueError(f"spin_us must be >= 0, got {spin_us}")
         self.endpoint = endpoint
@@ -114,58 +131,126 @@ class ShmServer(EmulatorService):
         self._rx_slot: np.ndarray = np.frombuffer(base, pdo.RXPDO, self.n, REQ_OFFSET)
         self._tx_slot: np.ndarray = np.frombuffer(base, pdo.TXPDO, self.n, REP_OFFSET)
         self._tx_bytes = self._tx_slot.view(np.uint8).data
+        self._rx = np.zeros(self.n, dtype=pdo.RXPDO)  # the outputs, copied out of the request slot
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
+        # a reply an injected delay holds: (due, monotonic s; seq, kind, payload, working counter)
+        self._held: tuple[float, int, int, bytes, int] | None = None
 
     # -- one request -------------------------------------------------------------------------------
-    def serve_one(self, seq: int, now_s: float) -> None:
-        """Answer request seq (already in the request slot) and publish the reply."""
+    def serve_one(self, now_s: float) -> bool:
+        """Take the request in the slot and answer it: publish its reply, hold it for an injected
+        delay, or, lost, never. False if it could not be taken (the link is writing it)."""
+        taken = self._take()
+        if taken is None:
+            return False
+        seq, kind, length, cycle, request = taken
+        self.requests += 1
+        if kind == KIND_PDO:
+            outcome = self.process_data(self._rx, cycle, now_s)
+            if outcome is None:
+                return True  # lost on purpose (an injected fault)
+            tx, lost_op = outcome
+            if lost_op:
+                wkc, entries = self.short_working_counter(lost_op)
+                self._reply(seq, KIND_PDO_SHORT, np.array(entries, dtype="<u4").tobytes(), wkc)
+            elif self._reply_delay_s:
+                self._reply(seq, KIND_PDO, tx.tobytes(), 0)
+            else:  # the cycle's path: straight into the reply slot
+                self._held = None  # a newer reply than the one held: that one would be stale
+                pdo.write_image(self._tx_bytes, tx)
+                self._publish(seq, KIND_PDO, self._tx_slot.nbytes)
+            return True
+        if request is not None:
+            reply = self.handle(request, now_s)
+            if reply is None:
+                return True  # lost on purpose (an injected fault)
+        else:
+            self.errors += 1
+            reply = messages.pack(
+                {"type": "error", "error": f"request of kind {kind} with {length} bytes is malformed"}
+            )
+        if len(reply) > SLOT_BYTES:
+            reply = messages.pack({"type": "error", "error": f"reply of {len(reply)} bytes too long"})
+        self._reply(seq, KIND_MESSAGE, reply, 0)
+        return True
+
+    def _take(self):
+        """Copy the request out of its slot under the seqlock → (seq, kind, length, cycle, message
+        bytes or None); process data go to self._rx. None if the link kept writing (it is
+        descheduled mid-write, or died there): tried again after the watchdog's turn."""
+        words = self.segment.words
+        for _ in range(TAKE_TRIES):
+            writing = words[W_REQ_WRITING]
+            if writing & 1:
+                os.sched_yield()
+                continue
+            seq, kind, length = words[W_REQ_SEQ], words[W_REQ_KIND], words[W_REQ_LEN]
+            cycle = words[W_REQ_CYCLE_LO] | words[W_REQ_CYCLE_HI] << 32
+            request = None
+            if kind == KIND_PDO and length == self._rx_slot.nbytes:
+                np.copyto(self._rx, self._rx_slot)
+            elif kind == KIND_MESSAGE and length <= SLOT_BYTES:
+                request = bytes(self.segment.bytes[REQ_OFFSET : REQ_OFFSET + length])
+            else:
+                kind = 0  # malformed: answered with an error
+            if words[W_REQ_WRITING] == writing:
+                self._seen = seq
+                return seq, kind, length, cycle, request
+        return None
+
+    def _reply(self, seq: int, kind: int, payload: bytes, wkc: int) -> None:
+        """Publish a reply now, or hold it while an injected delay lasts."""
+        if self._reply_delay_s:
+            self._held = (time.monotonic() + self._reply_delay_s, seq, kind, payload, wkc)
+            return
+        self._held = None
+        self._write_reply(seq, kind, payload, wkc)
+
+    def _write_reply(self, seq: int, kind: int, payload: bytes, wkc: int) -> None:
+        self.segment.bytes[REP_OFFSET : REP_OFFSET + len(payload)] = payload
+        self.segment.words[W_REP_WKC] = wkc
+        self._publish(seq, kind, len(payload))
+
+    def _publish(self, seq: int, kind: int, length: int) -> None:
         segment = self.segment
         words = segment.words
-        kind, length = words[W_REQ_KIND], words[W_REQ_LEN]
-        if kind == KIND_PDO and length == self._rx_slot.nbytes:
-            self.last_fresh_s = now_s
-            emulator = self.emulator
-            emulator.set_outputs(self._rx_slot)
-            if self.clock == "lockstep":
-                emulator.step()
-            pdo.write_image(self._tx_bytes, emulator.tx)
-            cycle = emulator.cycle
-            words[W_PLANT_CYCLE_LO] = cycle & 0xFFFFFFFF
-            words[W_PLANT_CYCLE_HI] = cycle >> 32
-            words[W_REP_KIND] = KIND_PDO
-            words[W_REP_LEN] = self._tx_slot.nbytes
-        else:
-            if kind == KIND_MESSAGE and length <= SLOT_BYTES:
-                answer = self.handle(bytes(segment.bytes[REQ_OFFSET : REQ_OFFSET + length]), now_s)
-                # handle() loses a reply only by an injected fault; a ShmServer has no fault schedule
-                # (SHM_HAS_NO_FAULTS)
-                assert answer is not None
-                reply = answer
-            else:
-                self.errors += 1
-                reply = messages.pack(
-                    {"type": "error", "error": f"request of kind {kind} with {length} bytes is malformed"}
-                )
-            if len(reply) > SLOT_BYTES:
-                reply = messages.pack({"type": "error", "error": f"reply of {len(reply)} bytes too long"})
-            segment.bytes[REP_OFFSET : REP_OFFSET + len(reply)] = reply
-            words[W_REP_KIND] = KIND_MESSAGE
-            words[W_REP_LEN] = len(reply)
-        self.requests += 1
-        words[W_REP_SEQ] = seq
+        cycle = self.emulator.cycle
+        words[W_PLANT_CYCLE_LO] = cycle & 0xFFFFFFFF
+        words[W_PLANT_CYCLE_HI] = cycle >> 32
+        words[W_REP_KIND] = kind
+        words[W_REP_LEN] = length
+        words[W_REP_SEQ] = seq  # last: the reply is whole when the link sees it
         if words[W_CLIENT_WAITING]:
             segment.futex.wake(W_REP_SEQ)
 
+    def _release_held(self, now_s: float) -> float:
+        """Publish the held reply if it is due → when the next one is (inf: none held)."""
+        held = self._held
+        if held is None:
+            return float("inf")
+        if now_s < held[0]:
+            return held[0]
+        self._held = None
+        self._write_reply(*held[1:])
+        return float("inf")
+
     def _wait_request(self, deadline_s: float) -> bool:
-        """Serve the next request if one comes before deadline_s (monotonic); True if one came."""
+        """Serve the next request if one comes before deadline_s (monotonic) or a held reply is
+        due; True if one came."""
+        if self._held is not None:
+            deadline_s = min(deadline_s, self._release_held(time.monotonic()))
         seq = self.segment.wait_change(
             W_REQ_SEQ, self._seen, W_SERVER_WAITING, self.spin_s, deadline_s, _always_alive
         )
         if seq is None:
             return False
-        self._seen = seq
-        self.serve_one(seq, time.monotonic())
+        if not self.serve_one(time.monotonic()):
+            time.sleep(TAKE_RETRY_S)  # a writer that died mid-write costs a poll, not a CPU
+        elif self.segment.words[W_REQ_SEQ] != self._seen:
+            # one came while this one was served (an injected stall): the latest outputs now, as
+            # the ZeroMQ server drains its queue (a stop requested meanwhile would forget them)
+            self.serve_one(time.monotonic())
         return True
 
     # -- loop ----------------------------------------------------------------------------------------
@@ -203,6 +288,8 @@ class ShmServer(EmulatorService):
             os.unlink(self.path)
         except FileNotFoundError:
             pass
+        if self.faults is not None:
+            self.faults.close()
 
 
 def _always_alive() -> None:

@@ -199,6 +199,27 @@ class EmulatorService:
                 f"cycle {cycle} is {cycle - self.last_cycle} ahead of the last one ({self.last_cycle}), "
                 f"more than {MAX_CYCLE_JUMP}; refused (a new master sends hello first)"
             )
+        outcome = self.process_data(rx, cycle, now_s)
+        if outcome is None:
+            self.last_reply = None
+            return None
+        tx, lost_op = outcome
+        reply = {
+            "type": "pdo",
+            "cycle": cycle,
+            "tx": tx.tobytes(),
+            "plant_cycle": self.emulator.cycle,
+            "wkc": 3 * self.n,
+        }
+        if lost_op:
+            reply["wkc"], reply["al"] = self.short_working_counter(lost_op)
+        self.last_reply = messages.pack(reply)
+        return self.last_reply
+
+    def process_data(self, rx: np.ndarray, cycle: int, now_s: float) -> tuple[np.ndarray, list] | None:
+        """The outputs of the master's cycle ``cycle`` (its session's numbering) through the fault
+        schedule to the drives: → (the inputs to answer with, the op_loss faults active), or None
+        when an injected fault lost the frame. Every server's process data come through here."""
         if self.first_cycle is None:
             self.first_cycle, self.first_plant_cycle = cycle, self.emulator.cycle
             if self.faults is not None:
@@ -217,7 +238,6 @@ class EmulatorService:
             lost, self._reply_delay_s = self.faults.frame_verdict()
             if lost:
                 self.last_cycle = cycle  # the master's cycle happened; its outputs never arrived
-                self.last_reply = None
                 return None
             lost_op = self.faults.op_lost()
             if lost_op:
@@ -226,24 +246,17 @@ class EmulatorService:
                     rx[fault.drive] = np.zeros(1, dtype=pdo.RXPDO)  # safe outputs outside OP
         self.last_cycle = cycle
         self.last_fresh_s = now_s
+        emulator = self.emulator
+        emulator.set_outputs(rx)
         if self.clock == "lockstep":
-            tx = self.emulator.exchange(rx)
-        else:
-            self.emulator.set_outputs(rx)
-            tx = self.emulator.tx
-        reply = {
-            "type": "pdo",
-            "cycle": cycle,
-            "tx": tx.tobytes(),
-            "plant_cycle": self.emulator.cycle,
-            "wkc": 3 * self.n,
-        }
-        if lost_op:
-            slaves = sorted({f.drive for f in lost_op})
-            reply["wkc"] = 3 * self.n - 2 * len(slaves)  # a slave in SAFE-OP only reads (+1, not +3)
-            reply["al"] = [[f.drive, al.SAFE_OP_ERROR, f.code] for f in lost_op]
-        self.last_reply = messages.pack(reply)
-        return self.last_reply
+            emulator.step()
+        return emulator.tx, lost_op  # the emulator's own inputs: answer with them before its next step
+
+    def short_working_counter(self, lost_op: list) -> tuple[int, list[list[int]]]:
+        """An LRW's working counter with these slaves out of OP (+3 per slave in OP; a SAFE-OP slave
+        only reads, +1), and [slave, AL status, AL status code] of each."""
+        slaves = sorted({f.drive for f in lost_op})
+        return 3 * self.n - 2 * len(slaves), [[f.drive, al.SAFE_OP_ERROR, f.code] for f in lost_op]
 
     def _sdo(self, kind: str, message: dict) -> bytes:
         seq = messages.require_int(message, "seq", 0, 2**63)

@@ -270,8 +270,10 @@ def realtime_run(
     cyclictest: bool = True,
     progress=None,
     live: bool = False,
+    transport: str | None = None,
 ) -> dict:
-    """A real-time run of `seconds` against an emulator process; cyclictest beside it.
+    """A real-time run of `seconds` against an emulator process (over ``transport``, zmq or shm;
+    None: the scenario's link); cyclictest beside it.
 
     ``live``: with the live feed (hil/live.py) serving the log and a WebSocket client subscribed
     to every channel, each in its own process, as `hil run --live` with Foxglove attached."""
@@ -297,6 +299,7 @@ def realtime_run(
                 experiment.get("payload_com_m"),
                 scenario.section("trajectory")["home_q_rad"],
                 clock="realtime",
+                transport=transport,
             )
             with session:
                 with CycleLogWriter(
@@ -339,6 +342,7 @@ def realtime_run(
     summary = timing_summary(log["lateness_ns"], log["cycle_ns"], log["overrun"], log["skipped"], period_ns)
     result = {
         "seconds": seconds,
+        "transport": session.transport,
         "cycles": len(log),
         "controller": controller,
         "lateness_us": _p(log["lateness_ns"]),
@@ -727,6 +731,7 @@ def run_bench(
     cyclictest: bool = True,
     lockstep_seconds: float = 5.0,
     live: bool = True,
+    transport: str | None = None,
 ) -> dict:
     """Everything of `hil bench` in one run; see the module docstring. Returns the JSON dict.
     ``live``: a second real-time run with the live feed and a connected client (hil/live.py)."""
@@ -736,14 +741,24 @@ def run_bench(
     dma_fd = hold_dma_latency()  # every part measured with the CPUs kept out of deep idle states
     try:
         return _run_bench(
-            scenario, seconds, progress, say, cyclictest, lockstep_seconds, dma_fd is not None, live
+            scenario,
+            seconds,
+            progress,
+            say,
+            cyclictest,
+            lockstep_seconds,
+            dma_fd is not None,
+            live,
+            transport,
         )
     finally:
         if dma_fd is not None:
             os.close(dma_fd)
 
 
-def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, dma_held, live=True) -> dict:
+def _run_bench(
+    scenario, seconds, progress, say, cyclictest, lockstep_seconds, dma_held, live=True, transport=None
+) -> dict:
     say(f"lockstep in-process ({lockstep_seconds:g} simulated s) ...")
     reference = long_reference(scenario, lockstep_seconds)
     inproc = lockstep_speed(scenario, "inprocess", lockstep_seconds, reference=reference)
@@ -769,11 +784,13 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
         "shm_echo": shm_echo(),
     }
     say(f"real-time run, {seconds:g} s, cyclictest beside it ...")
-    rt = realtime_run(scenario, seconds, cyclictest=cyclictest, progress=progress)
+    rt = realtime_run(scenario, seconds, cyclictest=cyclictest, progress=progress, transport=transport)
     rt_live = None
     if live:
         say(f"real-time run, {seconds:g} s, with the live feed and a WebSocket client subscribed ...")
-        rt_live = realtime_run(scenario, seconds, cyclictest=False, progress=progress, live=True)
+        rt_live = realtime_run(
+            scenario, seconds, cyclictest=False, progress=progress, live=True, transport=transport
+        )
     keys = ("p50", "p99", "p999", "max")
     parts = {
         "controller_step": steps,
@@ -833,6 +850,7 @@ def _run_bench(scenario, seconds, progress, say, cyclictest, lockstep_seconds, d
     }
     return {
         "realtime": {
+            "transport": rt["transport"],
             "lateness_us": {k: rt["lateness_us"][k] for k in keys},
             "cycle_us": {k: rt["cycle_us"][k] for k in keys},
             "overrun_fraction": rt["overrun_fraction"],
@@ -918,7 +936,8 @@ def format_bench(result: dict) -> str:
 
     rt = result["realtime"]
     lines = [
-        f"real-time run: {rt['cycles']} cycles in {rt['seconds']:g} s, overruns {rt['overruns']} "
+        f"real-time run over {rt['transport']}: {rt['cycles']} cycles in {rt['seconds']:g} s, "
+        f"overruns {rt['overruns']} "
         f"({100 * rt['overrun_fraction']:.3f} %), skipped ticks {rt['skipped']}, "
         f"dropped log records {rt['dropped_records']}",
         row("lateness", rt["lateness_us"]),

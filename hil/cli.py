@@ -43,10 +43,6 @@ def cmd_emulate(args) -> int:
         raise ConfigError(f"--initial-q has {initial_q.size} values, the arm has {len(config.drives)} joints")
     # Everything the user gave is checked before the plant is built.
     faults = parse_faults(scenario_faults + (args.fault or []), len(config.drives), config.period_s)
-    if faults and args.transport == "shm":
-        from transport.shm_link import SHM_HAS_NO_FAULTS
-
-        raise ConfigError(f"--fault / [faults].inject: {SHM_HAS_NO_FAULTS}")
     if args.transport == "ethercat":
         import socket
 
@@ -124,23 +120,25 @@ def cmd_emulate(args) -> int:
             flush=True,
         )
         return 0
-    if args.transport == "shm":
-        from drive_emulator.shm_server import ShmServer
+    try:
+        if args.transport == "shm":
+            from drive_emulator.shm_server import ShmServer
 
-        endpoint = args.endpoint if args.endpoint.startswith("shm://") else DEFAULT_SHM_ENDPOINT
-        server: ShmServer | ZmqServer = ShmServer(emulator, endpoint, clock=args.clock, spin_us=args.spin_us)
-        args.endpoint = endpoint
-    else:
-        from drive_emulator.zmq_server import ZmqServer
+            endpoint = args.endpoint if args.endpoint.startswith("shm://") else DEFAULT_SHM_ENDPOINT
+            server: ShmServer | ZmqServer = ShmServer(
+                emulator, endpoint, clock=args.clock, spin_us=args.spin_us, faults=schedule
+            )
+            args.endpoint = endpoint
+        else:
+            from drive_emulator.zmq_server import ZmqServer
 
-        try:
             server = ZmqServer(
                 emulator, args.endpoint, clock=args.clock, faults=schedule, allow_remote=args.allow_remote
             )
-        except BaseException:
-            fault_log.close()
-            emulator.close()
-            raise
+    except BaseException:
+        fault_log.close()
+        emulator.close()
+        raise
     server.install_signal_handlers()
     if args.clock == "realtime":
         from hilbase.rt import format_settings, prepare_realtime
@@ -439,6 +437,7 @@ def cmd_bench(args) -> int:
             cyclictest=not args.no_cyclictest,
             lockstep_seconds=args.lockstep_seconds,
             live=not args.no_live,
+            transport=args.transport,
         )
     if args.json:
         from hil.analyze import json_safe
@@ -740,14 +739,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--transport",
         choices=("zmq", "shm", "ethercat"),
         help="zmq or shm: hil starts an emulator process and reaches it over ZeroMQ or shared "
-        "memory (default: [transport].kind); ethercat: pysoem master on "
+        "memory (default: [transport].kind; unset: the scheme of an endpoint to attach to, else shm "
+        "on Linux x86-64 and zmq elsewhere); ethercat: pysoem master on "
         "--ifname, to real drives or to `hil emulate --transport ethercat`",
     )
     run.add_argument("--ifname", help="network interface of the EtherCAT bus")
     run.add_argument(
         "--endpoint",
-        help="attach to a `hil emulate` already serving at this endpoint (ZeroMQ, or shm://NAME with --transport shm) instead of starting "
-        "one (default: [transport].endpoint; none: hil starts its own emulator)",
+        help="attach to a `hil emulate` already serving at this endpoint (ZeroMQ ipc:// or tcp://, or "
+        "shm://NAME: shared memory) instead of starting one (default: [transport].endpoint or "
+        "shm_endpoint; none: hil starts its own emulator)",
     )
     run.add_argument(
         "--fault",
@@ -860,7 +861,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip the second real-time run with the live feed and a WebSocket client connected",
     )
-    bench_cmd.add_argument("--transport", choices=("zmq", "ethercat"), default="zmq")
+    bench_cmd.add_argument(
+        "--transport",
+        choices=("zmq", "shm", "ethercat"),
+        help="the real-time run's link to its emulator, zmq or shm (default: the scenario's, as hil "
+        "run takes it; lockstep is measured over both); ethercat: the LRW round trip on a veth pair",
+    )
     bench_cmd.add_argument(
         "--ethercat-clock",
         choices=("lockstep", "realtime"),

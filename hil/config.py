@@ -304,7 +304,23 @@ def load_scenario(path: str | Path | None = None, _variants: tuple[Path, ...] = 
 
 def _transport_kind(raw: dict) -> str:
     table = raw.get("transport", {})
-    return str(table.get("kind", "zmq")) if isinstance(table, dict) else "zmq"
+    return transport_kind(table if isinstance(table, dict) else {})
+
+
+def transport_kind(table: dict, named: str | None = None, endpoint: str | None = None) -> str:
+    """The link a run takes: the one named (--transport, else [transport].kind); else the one the
+    emulator to attach to speaks (--endpoint, else [transport].endpoint / shm_endpoint: shm:// is
+    shared memory, ipc:// and tcp:// ZeroMQ); else shared memory where hil's link runs (Linux on
+    x86-64), ZeroMQ elsewhere. Results do not depend on it, only speed (README, Shared memory)."""
+    from transport.shm_link import SHM_SUPPORTED
+
+    kind = named or table.get("kind")
+    if kind:
+        return str(kind)
+    endpoint = endpoint or table.get("endpoint") or table.get("shm_endpoint")
+    if endpoint:
+        return "shm" if str(endpoint).startswith("shm://") else "zmq"
+    return "shm" if SHM_SUPPORTED else "zmq"
 
 
 def _merge(base: dict, over: dict) -> dict:

@@ -27,14 +27,14 @@ from controller.cia402_master import SHUTDOWN, EnableSequence, ResetBudget, rese
 from controller.laws import make_law
 from controller.model import RigidBodyModel
 from controller.trajectory import Reference, ShiftedReference, build_reference, rerun_reference
-from hil.config import FaultOptions, Scenario
+from hil.config import FaultOptions, Scenario, transport_kind
 from hil.cyclelog import CycleLogWriter
 from hil.cyclic import BusLost, stop_drives, track
 from hilbase.errors import ConfigError, HilError
 from transport import cia402, pdo
 from transport.errors import LinkError, LinkLost, error_text
 from transport.scaling import DriveScaling
-from transport.shm_link import DEFAULT_SPIN_US, SHM_HAS_NO_FAULTS, ShmLink, segment_path
+from transport.shm_link import DEFAULT_SPIN_US, ShmLink, segment_path
 from transport.zmq_link import ZmqLink
 
 ENABLE_TIMEOUT_CYCLES = 2000
@@ -472,15 +472,13 @@ class DriveSession(CyclicBringUp):
         self.started = False
         self.first_loop_link_cycle: int | None = None
         table = scenario.section("transport")
-        self.transport = transport or table.get("kind", "zmq")
+        self.transport = transport_kind(table, transport, endpoint)
         self.emulator: EmulatorProcess | None = None
         self.link: Any
         inject = faults if faults is not None else scenario.faults.inject
         attaching = self.transport == "ethercat" or bool(
             endpoint or table.get("shm_endpoint" if self.transport == "shm" else "endpoint")
         )
-        if inject and self.transport == "shm":  # the same: the shm server has no fault schedule
-            raise ConfigError(f"faults {list(inject)}: {SHM_HAS_NO_FAULTS}")
         if inject and attaching:  # they would silently not happen
             raise ConfigError(
                 f"faults {list(inject)} (--fault / [faults].inject) reach only an emulator hil run "

@@ -214,20 +214,7 @@ def test_bad_fault_spec_on_the_command_line_is_one_line_before_anything_starts()
     assert "joint" in result.stderr and "[1, 6]" in result.stderr
 
 
-@pytest.mark.parametrize("command", ["emulate", "run"])
-def test_faults_over_shared_memory_are_refused_not_silently_dropped(command):
-    """The shm server has no fault schedule: hil emulate / hil run announced the faults and injected
-    none; now both refuse in one line before anything starts."""
-    target = str(DRIVES) if command == "emulate" else "configs/default.toml"
-    argv = [sys.executable, "-m", "hil.cli", command, target, "--transport", "shm"]
-    argv += ["--fault", "drive_fault:joint=2,code=0x2310,at=1s"]
-    result = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert result.returncode == 2, result.stderr
-    assert one_line(result.stderr), result.stderr
-    assert "shared-memory" in result.stderr and "--transport zmq" in result.stderr, result.stderr
-
-
-# -- a fault timeline over ZeroMQ -------------------------------------------------------------------
+# -- a fault timeline over ZeroMQ and over shared memory ---------------------------------------------
 TIMELINE = [
     "drive_fault:joint=3,code=0x2310,at=20c",
     "drive_fault:joint=5,code=0x4310,at=30c,warn=5c",
@@ -311,6 +298,12 @@ def test_fault_timeline_over_zeromq(ipc_dir, tmp_path, processes):
     master.close()
     assert stop(process) == 0
 
+    check_fault_log(log_path, lost)
+
+
+def check_fault_log(log_path, lost):
+    """The emulator's ground truth of TIMELINE: each fault injected and cleared at its cycle, and
+    the frames it lost (`lost`: the cycles the master saw lost to frame_loss)."""
     events = [json.loads(line) for line in log_path.read_text().splitlines()]
     kinds = [e["event"] for e in events]
     assert kinds[0] == "session" and kinds[-1] == "summary" and events[0]["faults"] == TIMELINE
@@ -325,6 +318,79 @@ def test_fault_timeline_over_zeromq(ipc_dir, tmp_path, processes):
     cleared = {e["spec"]: e for e in events if e["event"] == "clear"}
     assert cleared[TIMELINE[2]]["cycle"] == 43 and cleared[TIMELINE[3]]["cycle"] == 60
     assert cleared[TIMELINE[6]]["drops"] == len(lost)
+
+
+def test_fault_timeline_over_shared_memory(tmp_path, processes):
+    """The same timeline through `hil emulate --transport shm` and the ShmLink: the faults come at
+    the same cycles, the master sees the same effects (a lost or short-counted frame is FrameMissed,
+    the AL state of the slave out of OP recorded), and the fault log is the same ground truth."""
+    from transport.errors import FrameMissed
+    from transport.shm_link import ShmLink
+
+    endpoint = f"shm://hil-test-faults-{os.getpid()}"
+    log_path = tmp_path / "faults.jsonl"
+    args = [f"--fault={spec}" for spec in TIMELINE] + ["--fault-log", str(log_path)]
+    processes.append(process := start_emulate("--transport", "shm", *args, endpoint=endpoint))
+    link = ShmLink(endpoint, timeout_s=3.0)
+    link.open()
+    for j in range(N):
+        link.write_parameter(j, cia402.MODES_OF_OPERATION, 0, cia402.MODE_CST)
+    rmax = link.read_parameter(3, cia402.MAX_TORQUE)
+    rx = pdo.rx_image(N)
+    ok: dict[int, np.ndarray] = {}
+    missed: dict[int, FrameMissed] = {}
+    took_s: dict[int, float] = {}
+    for k in range(250):  # session cycle k = the k-th process data after the hello
+        rx["controlword"] = 0x06 if k < 3 else 0x07
+        expect_loss = 60 <= k < 65 or 80 <= k < 100
+        link.answer_timeout_s = 0.1 if expect_loss else 3.0
+        started = time.monotonic()
+        try:
+            ok[k] = link.exchange(rx)
+        except FrameMissed as miss:
+            missed[k] = miss
+        took_s[k] = time.monotonic() - started
+        if k == 55:
+            derated = link.read_parameter(3, cia402.MAX_TORQUE)
+        if k == 61:
+            link.timeout_s = 0.1
+            with pytest.raises(FrameMissed):
+                link.emulator_request({"type": "stats"})  # the link is down for messages too
+            link.timeout_s = 3.0
+        if k == 111:
+            assert link.al_state[5] == 0x14 and link.al_status_code[5] == 0x001A
+            assert list(link.al_state[:5]) == [8] * 5
+    restored = link.read_parameter(3, cia402.MAX_TORQUE)
+
+    assert states(ok[10]) == [State.SWITCHED_ON] * N
+    assert states(ok[19])[2] == State.SWITCHED_ON
+    assert (
+        states(ok[20])[2] in (State.FAULT_REACTION_ACTIVE, State.FAULT) and ok[20]["error_code"][2] == 0x2310
+    )
+    assert not ok[29]["statusword"][4] & cia402.SW_WARNING and ok[30]["statusword"][4] & cia402.SW_WARNING
+    assert (
+        states(ok[35])[4] in (State.FAULT_REACTION_ACTIVE, State.FAULT) and ok[35]["error_code"][4] == 0x4310
+    )
+    position = [int(ok[k]["position"][0]) for k in (39, 40, 42, 43)]
+    assert abs(position[1] - position[0] - 7777) <= 10 and abs(position[3] - position[0]) <= 10
+    assert (derated, restored) == (100, rmax) and rmax > 100
+    assert [k in missed for k in range(59, 66)] == [False] + [True] * 5 + [False]  # link loss
+    assert all(took_s[k] >= 0.05 for k in (70, 71, 72)) and took_s[73] < 0.05  # delayed replies
+    lost = [k for k in range(80, 100) if k in missed]
+    assert 1 <= len(lost) <= 15
+    short = [k for k in missed if k >= 100]
+    assert short == list(range(110, 115)), short  # op loss: only these, and as short counters
+    assert all(missed[k].working_counter == 3 * N - 2 for k in short)
+    assert states(ok[115])[5] == State.SWITCH_ON_DISABLED  # its outputs were ignored (controlword 0)
+    assert list(link.al_state) == [8] * N and not link.al_status_code.any()  # back in OP
+    fall = int(ok[219]["position"][1]) - int(ok[119]["position"][1])
+    still = int(ok[219]["position"][3]) - int(ok[119]["position"][3])
+    assert abs(fall) > 2000 and abs(still) <= 10, (fall, still)
+    assert took_s[230] >= 0.3  # the stall
+    assert link.emulator_request({"type": "stats"})["communication_faults"] == 0
+    link.close()
+    assert stop(process) == 0
+    check_fault_log(log_path, lost)
 
 
 def test_frame_loss_is_seeded(ipc_dir, processes):

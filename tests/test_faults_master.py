@@ -105,13 +105,14 @@ def cycles_logged(path: Path, at_least: int, timeout_s: float = 60.0, run=None) 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
-def test_a_killed_emulator_ends_the_run_at_once_with_the_link_lost_code(tmp_path, clock):
+@pytest.mark.parametrize("transport, clock", [("zmq", "lockstep"), ("zmq", "realtime"), ("shm", "lockstep")])
+def test_a_killed_emulator_ends_the_run_at_once_with_the_link_lost_code(tmp_path, transport, clock):
     """Before: ZmqLink waited timeout_s (2 s), then clean-up waited again: exit 4-6 s after the kill."""
     log = tmp_path / "run.cyclelog"
     realtime = clock == "realtime"
     config = short_config(tmp_path, seconds=8.0, base=GENTLE if realtime else None)
-    run = hil("run", config, *(REALTIME if realtime else ("--clock", clock)), "--log", log)
+    clocks = REALTIME if realtime else ("--clock", clock)
+    run = hil("run", config, *clocks, "--transport", transport, "--log", log)
     emulator = wait_for_child(run.pid)
     cycles_logged(log, 500)
     killed = time.monotonic()
@@ -434,28 +435,35 @@ def drives_safe_says_the_emulator(output: str) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    "clock, spec, exit_code, bound_cycles",
+    "transport, clock, spec, exit_code, bound_cycles",
     [
-        ("lockstep", "drive_fault:joint=3,code=0x2310,at=1s", 3, 2),
-        ("lockstep", "drive_fault:joint=2,code=0x4310,at=1s", 3, 2),
-        ("lockstep", "drive_fault:joint=5,code=0x7305,at=1s", 3, 2),
-        ("lockstep", "link_loss:at=1s,for=50ms", 4, 4),
-        ("lockstep", "op_loss:joint=4,at=1s,for=50ms", 4, 4),
-        ("lockstep", "frame_loss:rate=0.01,seed=7,at=0.5s,for=1s", 0, None),
-        ("realtime", "stall:at=1s,for=300ms", 4, 4),
-        ("realtime", "drive_fault:joint=1,code=0x3220,at=1s", 3, 2),
+        ("zmq", "lockstep", "drive_fault:joint=3,code=0x2310,at=1s", 3, 2),
+        ("zmq", "lockstep", "drive_fault:joint=2,code=0x4310,at=1s", 3, 2),
+        ("zmq", "lockstep", "drive_fault:joint=5,code=0x7305,at=1s", 3, 2),
+        ("zmq", "lockstep", "link_loss:at=1s,for=50ms", 4, 4),
+        ("zmq", "lockstep", "op_loss:joint=4,at=1s,for=50ms", 4, 4),
+        ("zmq", "lockstep", "frame_loss:rate=0.01,seed=7,at=0.5s,for=1s", 0, None),
+        ("zmq", "realtime", "stall:at=1s,for=300ms", 4, 4),
+        ("zmq", "realtime", "drive_fault:joint=1,code=0x3220,at=1s", 3, 2),
+        ("shm", "lockstep", "drive_fault:joint=3,code=0x2310,at=1s", 3, 2),
+        ("shm", "lockstep", "link_loss:at=1s,for=50ms", 4, 4),
+        ("shm", "lockstep", "op_loss:joint=4,at=1s,for=50ms", 4, 4),
+        ("shm", "lockstep", "frame_loss:rate=0.01,seed=7,at=0.5s,for=1s", 0, None),
+        ("shm", "realtime", "stall:at=1s,for=300ms", 4, 4),
+        ("shm", "realtime", "drive_fault:joint=1,code=0x3220,at=1s", 3, 2),
     ],
 )
-def test_fault_matrix(tmp_path, clock, spec, exit_code, bound_cycles):
+def test_fault_matrix(tmp_path, transport, clock, spec, exit_code, bound_cycles):
     """Each injected fault is detected within its bound (a drive fault ≤ 2 cycles, a lost bus as
     soon as the policy allows), the drives end safe, the log has every cycle, the exit code is the
-    documented one."""
+    documented one; over ZeroMQ and over shared memory alike."""
     from hil.timeline import fault_timeline, read_injected
 
     realtime = clock == "realtime"
     config = short_config(tmp_path, extra="[transport]\ntimeout_s = 0.5\n", base=GENTLE if realtime else None)
     log = tmp_path / "f.cyclelog"
-    run = hil("run", config, *(REALTIME if realtime else ("--clock", clock)), "--fault", spec, "--log", log)
+    clocks = REALTIME if realtime else ("--clock", clock)
+    run = hil("run", config, *clocks, "--transport", transport, "--fault", spec, "--log", log)
     code = run.wait(180)
     stderr = run.stderr.read()
     assert code == exit_code, stderr
@@ -484,16 +492,17 @@ def test_fault_matrix(tmp_path, clock, spec, exit_code, bound_cycles):
 
 
 @pytest.mark.slow
-def test_a_drive_out_of_op_is_in_the_cycle_log_with_its_al_state(tmp_path):
-    """op_loss over ZeroMQ in lockstep: from the cycle the short working counter came, the log has
-    that drive's AL state 0x14 (SAFE-OP + ERROR) and the injected AL status code, the others 8 (OP)
-    throughout; before it, every drive 8 with code 0."""
+@pytest.mark.parametrize("transport", ["zmq", "shm"])
+def test_a_drive_out_of_op_is_in_the_cycle_log_with_its_al_state(tmp_path, transport):
+    """op_loss in lockstep, over ZeroMQ and over shared memory: from the cycle the short working
+    counter came, the log has that drive's AL state 0x14 (SAFE-OP + ERROR) and the injected AL
+    status code, the others 8 (OP) throughout; before it, every drive 8 with code 0."""
     from hil.timeline import read_injected
 
     config = short_config(tmp_path, extra="[transport]\ntimeout_s = 0.5\n")
     log = tmp_path / "op.cyclelog"
     spec = "op_loss:joint=4,code=0x0032,at=1s,for=50ms"
-    run = hil("run", config, "--clock", "lockstep", "--fault", spec, "--log", log)
+    run = hil("run", config, "--clock", "lockstep", "--transport", transport, "--fault", spec, "--log", log)
     code = run.wait(180)
     stderr = run.stderr.read()
     assert code == 4, stderr  # the drive stays out of OP: the bus is lost after the policy's misses

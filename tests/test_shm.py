@@ -1,6 +1,7 @@
 """The shared-memory link and server over a real `hil emulate --transport shm` process: the same
-answers as ZeroMQ, a dead emulator surfacing as LinkLost (not a hang), one controller at a time,
-and identical cycle logs over both links in lockstep."""
+answers as ZeroMQ, a dead emulator surfacing as LinkLost (not a hang), a frozen one never blocking
+a send (the latest outputs win), one controller at a time, and identical cycle logs over both
+links in lockstep."""
 
 from __future__ import annotations
 
@@ -164,6 +165,40 @@ def test_emulator_dying_while_the_link_waits_is_link_lost(shm_emulator):
     with pytest.raises(LinkLost):
         link.receive()
     print(f"\nLinkLost {1e3 * (time.monotonic() - killed[0]):.2f} ms after SIGKILL")
+    link.close()
+
+
+def test_a_frozen_emulator_never_blocks_a_send_and_takes_the_latest_outputs(shm_emulator):
+    """SIGSTOPped, the emulator cannot take requests: each send still returns at once (it replaces
+    the untaken request), each receive is FrameMissed. Resumed, it serves the latest outputs only:
+    the plant steps once for the three sent (lockstep: one step per request served)."""
+    from transport.errors import FrameMissed
+
+    process, endpoint = shm_emulator(spin_us=0.0)
+    link = ShmLink(endpoint, timeout_s=LONG_TIMEOUT_S, spin_us=0.0)
+    link.open()
+    enable_and_drive(link, 30)  # operation enabled
+    rx = pdo.rx_image(N)
+    rx["controlword"] = 0x0F
+    before = link.emulator_request({"type": "stats"})["plant_cycle"]
+    link.answer_timeout_s = 0.05
+    process.send_signal(signal.SIGSTOP)
+    try:
+        for torque in (100, 200, 300):
+            rx["target_torque"] = torque
+            started = time.monotonic()
+            link.send(rx)
+            assert time.monotonic() - started < 0.01  # never waits for the frozen server
+            with pytest.raises(FrameMissed):
+                link.receive()
+    finally:
+        process.send_signal(signal.SIGCONT)
+    time.sleep(0.3)  # resumed: it serves the request in the slot (its answer comes too late, unread)
+    link.answer_timeout_s = LONG_TIMEOUT_S
+    link.exchange(rx)
+    stats = link.emulator_request({"type": "stats"})
+    assert stats["plant_cycle"] == before + 2, (before, stats)  # the untaken 100 and 200 were replaced
+    assert link.stale_replies == 2  # the 100 and the 200, abandoned unanswered
     link.close()
 
 

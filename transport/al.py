@@ -52,3 +52,20 @@ def al_status_text(code: int) -> str:
     except ImportError:  # pragma: no cover - pysoem is a dependency
         return "unknown AL status code"
     return str(pysoem.al_status_code_to_string(code))
+
+
+def record_out_of_op(entries, al_state, al_status_code) -> list[str]:
+    """A short working counter's list of [slave, AL status, AL status code], one per slave out of
+    OP, into a link's per-drive arrays (every other drive OP, code 0; a malformed entry is skipped)
+    → a description of each recorded."""
+    al_state[:] = OP
+    al_status_code[:] = 0
+    described = []
+    for entry in entries or []:
+        if not (isinstance(entry, (list, tuple)) and len(entry) == 3 and all(type(v) is int for v in entry)):
+            continue
+        d, state, code = entry
+        if 0 <= d < len(al_state) and 0 <= state <= 0xFF and 0 <= code <= 0xFFFF:
+            al_state[d], al_status_code[d] = state, code
+            described.append(f"drive {d}: AL state 0x{state:02X}, AL status code 0x{code:04X}")
+    return described

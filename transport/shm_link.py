@@ -7,6 +7,16 @@ sequence number; the reader waits until the number changes, then reads the slot.
 outstanding at a time (a ping-pong, as a cyclic exchange is), so a slot is never written while the
 other side reads it.
 
+The request slot is a seqlock: the link makes the ``writing`` counter odd, writes the slot, makes
+the counter even again, then stores the new sequence number; the server copies the slot out and keeps the copy only
+if the counter was even and unchanged around it. So the link never waits to write: a request the
+server has not taken yet (it is stalled, or still working on the previous one) is replaced by the
+newer one — the latest outputs win, as in an EtherCAT SyncManager's three-buffer mode — and the
+replaced frame is lost (FrameMissed when its answer does not come). An injected delay or stall
+holds the reply, never the master's next cycle. Each request carries the link's cycle number
+since its hello, so the server counts a session's cycles as the master does, replaced ones
+included.
+
 Hand-off: the waiter spins on the sequence number for ``spin_us`` (default 0; no system call, ~1 µs
 round trip when both processes are on a CPU), then sleeps in futex(2) on it in slices of at most 1 ms, having
 raised its ``waiting`` flag; the writer calls futex wake only when the flag is up. Between the
@@ -20,7 +30,9 @@ cleanly sets the header's ``closed`` flag (LinkLost at once).
 
 Process data travel as the raw PDO images (transport/pdo.py), no framing; every other request
 (hello, SDO, set_payload, stats) is the ZeroMQ link's msgpack message (transport/messages.py) in the
-slot, so both links speak the same protocol above the hand-off.
+slot, so both links speak the same protocol above the hand-off. A process-data reply with a short
+working counter (an injected op_loss) has its own kind: the counter in the header, and in the slot
+[slave, AL status, AL status code] of each slave out of OP as little-endian 32-bit words.
 
 Memory ordering: the slot is written before its sequence number and read after it; x86-64 keeps
 stores in order and loads in order (TSO), which is what this relies on. Other architectures would
@@ -35,6 +47,7 @@ import mmap
 import os
 import platform
 import select
+import sys
 import time
 from pathlib import Path
 
@@ -44,7 +57,7 @@ from transport import al, messages, pdo
 from transport.errors import FrameMissed, LinkError, LinkLost, SdoAbort
 
 MAGIC = 0x534C4948  # "HILS" little-endian
-VERSION = 1
+VERSION = 2  # 2: the request seqlock and cycle, short working counters
 SHM_DIR = Path("/dev/shm")
 SLOT_BYTES = messages.MAX_MESSAGE_BYTES
 # Header: 32-bit words.
@@ -54,26 +67,24 @@ W_SERVER_WAITING, W_CLIENT_WAITING = 6, 7
 W_CLOSED, W_N_DRIVES = 8, 9
 W_REQ_KIND, W_REQ_LEN, W_REP_KIND, W_REP_LEN = 10, 11, 12, 13
 W_PLANT_CYCLE_LO, W_PLANT_CYCLE_HI = 14, 15
-HEADER_BYTES = 64
+W_REQ_WRITING = 16  # the request slot's seqlock counter: odd while the link writes it
+W_REQ_CYCLE_LO, W_REQ_CYCLE_HI = 17, 18  # the link's process-data cycle since its hello
+W_REP_WKC = 19  # the working counter of a KIND_PDO_SHORT reply
+HEADER_BYTES = 128
 REQ_OFFSET = HEADER_BYTES
 REP_OFFSET = REQ_OFFSET + SLOT_BYTES
 SEGMENT_BYTES = REP_OFFSET + SLOT_BYTES
-KIND_PDO, KIND_MESSAGE = 1, 2
+KIND_PDO, KIND_MESSAGE, KIND_PDO_SHORT = 1, 2, 3
 SEQ_MASK = 0xFFFFFFFF
 SLICE_S = 1e-3  # longest sleep between peer checks
-# A lost or delayed reply would leave the link waiting on the one request/reply slot, so the shm
-# server takes no fault schedule; hil emulate and hil run refuse faults with it rather than inject
-# nothing.
-SHM_HAS_NO_FAULTS = (
-    "fault injection runs over ZeroMQ or EtherCAT (--transport zmq / ethercat); the shared-memory "
-    "server has no fault schedule"
-)
 # No spin by default: on a machine shared with other work a spinning waiter takes the CPU its peer
 # needs (measured slower here); on a dedicated machine [transport].spin_us = 100-200 gives ~1 µs hand-offs.
 DEFAULT_SPIN_US = 0.0
 
 _FUTEX_WAIT, _FUTEX_WAKE = 0, 1  # shared (not FUTEX_PRIVATE): the word is in a shared mapping
 _SYS_FUTEX = {"x86_64": 202}
+# Where this link runs: Linux (futex, pidfd, /dev/shm) on x86-64 (its memory ordering).
+SHM_SUPPORTED = sys.platform == "linux" and platform.machine() in _SYS_FUTEX
 _EAGAIN, _ETIMEDOUT, _EINTR = 11, 110, 4
 
 
@@ -217,6 +228,7 @@ class ShmLink:
         self.info: dict = {}
         self.seq = 0  # last request sequence number sent
         self.answered = True  # the last request's reply has been taken (or dropped)
+        self.cycle = 0  # process data sent since the hello (the server's session cycles)
         self.sdo_seq = 0
         self.stale_replies = 0
         self._rx_slot: np.ndarray | None = None
@@ -225,6 +237,7 @@ class ShmLink:
         # per drive, AL status and AL status code (transport/link.py): 0 until the first answer
         self.al_state = np.zeros(0, dtype=np.uint8)
         self.al_status_code = np.zeros(0, dtype=np.uint16)
+        self._al_all_op = False  # al_state says OP for every drive, codes 0
 
     @property
     def is_open(self) -> bool:
@@ -277,8 +290,9 @@ class ShmLink:
             words[W_CLIENT_PID] = os.getpid()
             self.seq = words[W_REQ_SEQ]
             self.answered = True
-            # A previous controller may have left a request unanswered (it died mid-cycle).
-            self._settle()
+            self.cycle = 0
+            if words[W_REQ_WRITING] & 1:  # a previous controller died writing a request
+                words[W_REQ_WRITING] += 1
             self.info = self._message({"type": "hello"})
             if self.info.get("protocol") != messages.PROTOCOL_VERSION:
                 raise LinkError(
@@ -293,6 +307,7 @@ class ShmLink:
             self._rx_bytes = self._rx_slot.view(np.uint8).data
             self.al_state = np.zeros(self.n_drives, dtype=np.uint8)
             self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
+            self._al_all_op = False
         except BaseException:
             if self.segment is segment:
                 self.close()
@@ -315,7 +330,7 @@ class ShmLink:
         if segment.words[W_CLOSED]:
             raise LinkLost(f"{self.endpoint}: the emulator stopped")
         if self.pidfd is not None and select.select([self.pidfd], [], [], 0)[0]:
-            raise LinkLost(f"{self.endpoint}: the emulator process (pid {self.server_pid}) died")
+            raise LinkLost(f"{self.endpoint}: the emulator process is gone (pid {self.server_pid})")
 
     def _wait_reply(self, timeout_s: float) -> bool:
         """Wait for the reply to request self.seq; True when it is in the reply slot."""
@@ -335,24 +350,30 @@ class ShmLink:
             if value == seq:
                 return True
 
-    def _settle(self) -> None:
-        """Before a new request: the previous one must be answered (its reply is dropped if
-        nobody took it), or the server would read a slot being rewritten."""
-        if self.answered:
-            return
-        if not self._wait_reply(self.timeout_s):
-            raise FrameMissed(
-                f"{self.endpoint}: the emulator has not answered request {self.seq} within "
-                f"{self.timeout_s:g} s; nothing new can be sent until it does"
-            )
+    def _abandon(self) -> None:
+        """The last request's reply is awaited no more (one that comes later is never read)."""
         self.answered = True
-        self.stale_replies += 1
+        if self._open_segment().words[W_REP_SEQ] != self.seq:
+            self.stale_replies += 1
+
+    def _begin_request(self) -> None:
+        """Before the slot is written: the last reply is awaited no more, the seqlock odd."""
+        words = self._open_segment().words
+        if not self.answered:
+            self._abandon()
+        words[W_REQ_WRITING] += 1
 
     def _post(self, kind: int, length: int) -> None:
+        """After the slot is written: its header, the seqlock even, then the new sequence number
+        (a server woken by it finds the request whole)."""
         segment = self._open_segment()
         words = segment.words
         words[W_REQ_KIND] = kind
         words[W_REQ_LEN] = length
+        cycle = self.cycle
+        words[W_REQ_CYCLE_LO] = cycle & 0xFFFFFFFF
+        words[W_REQ_CYCLE_HI] = cycle >> 32
+        words[W_REQ_WRITING] += 1
         self.seq = seq = (self.seq + 1) & SEQ_MASK
         self.answered = False
         words[W_REQ_SEQ] = seq
@@ -362,11 +383,11 @@ class ShmLink:
     def _message(self, message: dict) -> dict:
         """A msgpack request through the slots (hello, SDO, emulator requests)."""
         self._check_alive()
-        self._settle()
         data = messages.pack(message)
         if len(data) > SLOT_BYTES:
             raise LinkError(f"{message['type']} request of {len(data)} bytes exceeds {SLOT_BYTES}")
         segment = self._open_segment()
+        self._begin_request()
         segment.bytes[REQ_OFFSET : REQ_OFFSET + len(data)] = data
         self._post(KIND_MESSAGE, len(data))
         if not self._wait_reply(self.timeout_s):
@@ -418,11 +439,11 @@ class ShmLink:
         slot, slot_bytes = self._rx_slot, self._rx_bytes
         if slot is None or slot_bytes is None:
             raise LinkError("link is not open: call open() first")
-        if not self.answered:
-            self._settle()
         if self._open_segment().words[W_CLOSED]:
             raise LinkLost(f"{self.endpoint}: the emulator stopped")
+        self._begin_request()
         pdo.write_image(slot_bytes, rx)
+        self.cycle += 1
         self._post(KIND_PDO, slot.nbytes)
 
     def receive(self) -> np.ndarray:
@@ -434,19 +455,39 @@ class ShmLink:
         self.answered = True
         segment = self._open_segment()
         words = segment.words
-        if words[W_REP_KIND] != KIND_PDO or self._tx_slot is None:
+        kind = words[W_REP_KIND]
+        if kind == KIND_PDO_SHORT:
+            self._out_of_op(words[W_REP_WKC], words[W_REP_LEN])
+        if kind != KIND_PDO or self._tx_slot is None:
             length = min(words[W_REP_LEN], SLOT_BYTES)
             try:
                 error = messages.unpack(bytes(segment.bytes[REP_OFFSET : REP_OFFSET + length]))
             except messages.MessageError as bad:
                 error = {"error": str(bad)}
             raise LinkError(f"{self.endpoint}: emulator refused process data: {error.get('error')}")
-        # An answer: every drive exchanged process data, so every one is in OP. The shared-memory
-        # server injects no faults (drive_emulator/shm_server.py), so its answers have no short
-        # working counter to report; no answer (FrameMissed above) keeps the last known states.
-        if self.al_state[0] != al.OP:
+        # A full working counter: every drive exchanged process data, so every one is in OP; no
+        # answer (FrameMissed above) keeps the last known states.
+        if not self._al_all_op:
             self.al_state[:] = al.OP
+            self.al_status_code[:] = 0
+            self._al_all_op = True
         return pdo.copy_image(self._tx_slot)
+
+    def _out_of_op(self, wkc: int, length: int) -> None:
+        """A short working counter: the slaves it names are out of OP (recorded), FrameMissed."""
+        segment = self._open_segment()
+        words = np.frombuffer(segment.mapping, np.uint32, min(length, SLOT_BYTES) // 4, REP_OFFSET)
+        entries = [tuple(int(v) for v in words[i : i + 3]) for i in range(0, len(words) - 2, 3)]
+        del words  # a view of the mapping would keep it from closing
+        self._al_all_op = False
+        states = al.record_out_of_op(entries, self.al_state, self.al_status_code)
+        expected = 3 * self.n_drives
+        raise FrameMissed(
+            f"{self.endpoint}: request {self.seq}: working counter {wkc}, expected {expected}"
+            + (f" ({'; '.join(states)})" if states else ""),
+            working_counter=wkc,
+            expected=expected,
+        )
 
     @property
     def plant_cycle(self) -> int:

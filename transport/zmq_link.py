@@ -172,25 +172,19 @@ class ZmqLink:
         # with "al": [slave, AL status, AL status code] of each slave out of OP.
         wkc, expected = reply.get("wkc"), 3 * self.n_drives
         short = isinstance(wkc, int) and wkc != expected
-        if short or not self._al_all_op:  # the arrays are rewritten only when they change
-            self.al_state[:] = al.OP
-            self.al_status_code[:] = 0
-            self._al_all_op = not short
         if short:
-            states = []
-            for entry in reply.get("al") or []:
-                if not (isinstance(entry, list) and len(entry) == 3 and all(type(v) is int for v in entry)):
-                    continue
-                d, state, code = entry
-                if 0 <= d < self.n_drives and 0 <= state <= 0xFF and 0 <= code <= 0xFFFF:
-                    self.al_state[d], self.al_status_code[d] = state, code
-                    states.append(f"drive {d}: AL state 0x{state:02X}, AL status code 0x{code:04X}")
+            self._al_all_op = False
+            states = al.record_out_of_op(reply.get("al"), self.al_state, self.al_status_code)
             raise FrameMissed(
                 f"{self.endpoint}: cycle {cycle}: working counter {wkc}, expected {expected}"
                 + (f" ({'; '.join(states)})" if states else ""),
                 working_counter=wkc,
                 expected=expected,
             )
+        if not self._al_all_op:  # the arrays are rewritten only when they change
+            self.al_state[:] = al.OP
+            self.al_status_code[:] = 0
+            self._al_all_op = True
         try:
             return pdo.parse_image(reply["tx"], pdo.TXPDO, self.n_drives)
         except (KeyError, ValueError) as error:
