@@ -51,11 +51,19 @@ def _close(master):
     master.close()
 
 
-def _enable(link, rx, max_cycles=50):
-    """Walk the CiA-402 state machine with the shared table until Operation enabled."""
+def _enable(link, rx, max_cycles=50, late_allowed=0):
+    """Walk the CiA-402 state machine with the shared table until Operation enabled; up to
+    ``late_allowed`` replies later than the receive timeout are tolerated (real time, loaded)."""
     states = []
+    late = 0
     for _ in range(max_cycles):
-        tx = link.exchange(rx)
+        try:
+            tx = link.exchange(rx)
+        except LinkError as error:
+            late += 1
+            if "working counter -1" not in str(error) or late > late_allowed:
+                raise
+            continue
         state = [cia402.state_from_statusword(int(s)) for s in tx["statusword"]]
         states.append(state[0])
         if all(s == cia402.State.OPERATION_ENABLED for s in state):
@@ -217,7 +225,7 @@ def test_realtime_clock_steps_the_plant_on_its_own():
         try:
             rx = pdo.rx_image(2)
             rx["mode"] = cia402.MODE_CST
-            _enable(link, rx)
+            _enable(link, rx, late_allowed=10)  # CI once saw cycle 2's reply come after 2 ms
             t0 = time.monotonic()
             lost = 0
             for _ in range(100):  # at 2 ms: the plant runs at 1 kHz regardless
