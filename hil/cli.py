@@ -123,6 +123,10 @@ def cmd_emulate(args) -> int:
     try:
         if args.transport == "shm":
             from drive_emulator.shm_server import ShmServer
+            from transport.shm_link import default_spin_us
+
+            if args.spin_us is None:
+                args.spin_us = default_spin_us(args.clock)
 
             endpoint = args.endpoint if args.endpoint.startswith("shm://") else DEFAULT_SHM_ENDPOINT
             server: ShmServer | ZmqServer = ShmServer(
@@ -632,10 +636,9 @@ def build_parser() -> argparse.ArgumentParser:
     emulate.add_argument(
         "--spin-us",
         type=float,
-        default=0.0,
         metavar="US",
         help="--transport shm: spin this long for the next request before sleeping in futex "
-        "(default %(default)s: sleep at once, best on a shared machine; 100-200 on a dedicated one)",
+        "(default: 500 in lockstep on two CPUs or more, else 0; 0 on a machine busy with other work)",
     )
     emulate.add_argument("--ifname", help="network interface for --transport ethercat")
     emulate.add_argument(

@@ -34,7 +34,7 @@ from hilbase.errors import ConfigError, HilError
 from transport import cia402, pdo
 from transport.errors import LinkError, LinkLost, error_text
 from transport.scaling import DriveScaling
-from transport.shm_link import DEFAULT_SPIN_US, ShmLink, segment_path
+from transport.shm_link import ShmLink, default_spin_us, segment_path
 from transport.zmq_link import ZmqLink
 
 ENABLE_TIMEOUT_CYCLES = 2000
@@ -490,7 +490,7 @@ class DriveSession(CyclicBringUp):
             shm = self.transport == "shm"
             endpoint = endpoint or table.get("shm_endpoint" if shm else "endpoint")
             timeout_s = float(table.get("timeout_s", 2.0))
-            spin_us = float(table.get("spin_us", DEFAULT_SPIN_US)) if shm else None
+            spin_us = float(table.get("spin_us", default_spin_us(self.clock))) if shm else None
             if not endpoint:
                 self.emulator = EmulatorProcess(
                     scenario.emulator_path,
@@ -507,7 +507,9 @@ class DriveSession(CyclicBringUp):
             else:
                 self.notes.append(f"attached to the emulator at {endpoint}: the payload is the one it has")
             if shm:  # the shared-memory link notices a dead emulator itself (pidfd)
-                self.link = ShmLink(endpoint, timeout_s, float(table.get("spin_us", DEFAULT_SPIN_US)))
+                self.link = ShmLink(
+                    endpoint, timeout_s, float(table.get("spin_us", default_spin_us(self.clock)))
+                )
             else:
                 alive = self.emulator.alive if self.emulator is not None else None
                 self.link = ZmqLink(endpoint, timeout_s, peer_alive=alive)

@@ -17,8 +17,9 @@ holds the reply, never the master's next cycle. Each request carries the link's 
 since its hello, so the server counts a session's cycles as the master does, replaced ones
 included.
 
-Hand-off: the waiter spins on the sequence number for ``spin_us`` (default 0; no system call, ~1 µs
-round trip when both processes are on a CPU), then sleeps in futex(2) on it in slices of at most 1 ms, having
+Hand-off: the waiter spins on the sequence number for ``spin_us`` (default_spin_us: 500 µs in
+lockstep on two CPUs, else 0; ~1 µs round trip when both processes are on a CPU, a yield every 64
+loads), then sleeps in futex(2) on it in slices of at most 1 ms, having
 raised its ``waiting`` flag; the writer calls futex wake only when the flag is up. Between the
 writer's store and its flag load x86 may reorder (no fence is reachable from Python), so a wake-up
 can be lost: the sleeper then wakes at the end of its slice — bounded, never a hang.
@@ -77,9 +78,20 @@ SEGMENT_BYTES = REP_OFFSET + SLOT_BYTES
 KIND_PDO, KIND_MESSAGE, KIND_PDO_SHORT = 1, 2, 3
 SEQ_MASK = 0xFFFFFFFF
 SLICE_S = 1e-3  # longest sleep between peer checks
-# No spin by default: on a machine shared with other work a spinning waiter takes the CPU its peer
-# needs (measured slower here); on a dedicated machine [transport].spin_us = 100-200 gives ~1 µs hand-offs.
+# A link or server made without a spin sleeps at once; hil's own runs take default_spin_us().
 DEFAULT_SPIN_US = 0.0
+# In lockstep each side waits while the other computes. Where both processes have a CPU, a waiter
+# that spins hands off in microseconds against a futex wake-up's tens to hundreds (lockstep 1.4-2.3x
+# real time without, 2.8-4.5x with, on the 2-core VM: README). The spin yields the CPU every 64
+# loads, so other work on a busy machine still runs. In real time the answer is waiting when the
+# loop reads it, and the server would spin at every tick: no spin.
+LOCKSTEP_SPIN_US = 500.0
+
+
+def default_spin_us(clock: str) -> float:
+    """[transport].spin_us when unset: LOCKSTEP_SPIN_US in lockstep on two CPUs or more, else 0."""
+    return LOCKSTEP_SPIN_US if clock == "lockstep" and len(os.sched_getaffinity(0)) >= 2 else 0.0
+
 
 _FUTEX_WAIT, _FUTEX_WAKE = 0, 1  # shared (not FUTEX_PRIVATE): the word is in a shared mapping
 _SYS_FUTEX = {"x86_64": 202}
@@ -160,11 +172,13 @@ class Segment:
         clock = time.monotonic
         now = clock()
         spin_until = min(now + spin_s, deadline_s)
+        yield_cpu = os.sched_yield
         while now < spin_until:
             for _ in range(64):  # a clock read per 64 loads
                 value = words[word]
                 if value != old:
                     return value
+            yield_cpu()
             now = clock()
         wait = self.futex.wait
         while True:
