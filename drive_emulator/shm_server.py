@@ -272,8 +272,12 @@ class ShmServer(EmulatorService):
             missed = (-remaining_ns) // period_ns  # whole periods already over: skipped, not caught up
             self.skipped_ticks += missed
             deadline_ns += (missed + 1) * period_ns
-            self.emulator.step()
+            # What came first, as the ZeroMQ server does: a server whose steps run late would
+            # otherwise step back to back and answer nothing (CI: 80 ms without an answer)
+            if self.segment.words[W_REQ_SEQ] != self._seen:
+                self.serve_one(time.monotonic())
             self._watchdog(clock())
+            self.emulator.step()
 
     def close(self) -> None:
         if self.closed:

@@ -433,25 +433,23 @@ def drives_safe_says_the_emulator(output: str) -> bool:
     return all(name.upper().replace(" ", "_") in safe for name in states)
 
 
+# (clock, spec, exit code, detection bound in cycles, the links it runs over)
+FAULT_MATRIX = [
+    ("lockstep", "drive_fault:joint=3,code=0x2310,at=1s", 3, 2, ("zmq", "shm")),
+    ("lockstep", "drive_fault:joint=2,code=0x4310,at=1s", 3, 2, ("zmq",)),
+    ("lockstep", "drive_fault:joint=5,code=0x7305,at=1s", 3, 2, ("zmq",)),
+    ("lockstep", "link_loss:at=1s,for=50ms", 4, 4, ("zmq", "shm")),
+    ("lockstep", "op_loss:joint=4,at=1s,for=50ms", 4, 4, ("zmq", "shm")),
+    ("lockstep", "frame_loss:rate=0.01,seed=7,at=0.5s,for=1s", 0, None, ("zmq", "shm")),
+    ("realtime", "stall:at=1s,for=300ms", 4, 4, ("zmq", "shm")),
+    ("realtime", "drive_fault:joint=1,code=0x3220,at=1s", 3, 2, ("zmq", "shm")),
+]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "transport, clock, spec, exit_code, bound_cycles",
-    [
-        ("zmq", "lockstep", "drive_fault:joint=3,code=0x2310,at=1s", 3, 2),
-        ("zmq", "lockstep", "drive_fault:joint=2,code=0x4310,at=1s", 3, 2),
-        ("zmq", "lockstep", "drive_fault:joint=5,code=0x7305,at=1s", 3, 2),
-        ("zmq", "lockstep", "link_loss:at=1s,for=50ms", 4, 4),
-        ("zmq", "lockstep", "op_loss:joint=4,at=1s,for=50ms", 4, 4),
-        ("zmq", "lockstep", "frame_loss:rate=0.01,seed=7,at=0.5s,for=1s", 0, None),
-        ("zmq", "realtime", "stall:at=1s,for=300ms", 4, 4),
-        ("zmq", "realtime", "drive_fault:joint=1,code=0x3220,at=1s", 3, 2),
-        ("shm", "lockstep", "drive_fault:joint=3,code=0x2310,at=1s", 3, 2),
-        ("shm", "lockstep", "link_loss:at=1s,for=50ms", 4, 4),
-        ("shm", "lockstep", "op_loss:joint=4,at=1s,for=50ms", 4, 4),
-        ("shm", "lockstep", "frame_loss:rate=0.01,seed=7,at=0.5s,for=1s", 0, None),
-        ("shm", "realtime", "stall:at=1s,for=300ms", 4, 4),
-        ("shm", "realtime", "drive_fault:joint=1,code=0x3220,at=1s", 3, 2),
-    ],
+    [(link, *case[:4]) for case in FAULT_MATRIX for link in case[4]],
 )
 def test_fault_matrix(tmp_path, transport, clock, spec, exit_code, bound_cycles):
     """Each injected fault is detected within its bound (a drive fault ≤ 2 cycles, a lost bus as

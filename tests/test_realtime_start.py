@@ -34,7 +34,9 @@ def enabled_throughout(log) -> bool:
 
 
 @pytest.mark.slow
-def test_twenty_realtime_starts_over_zeromq_without_a_watchdog_trip(tmp_path):
+@pytest.mark.parametrize("transport", ["zmq", "shm"])
+def test_twenty_realtime_starts_without_a_watchdog_trip(tmp_path, transport):
+    """Over ZeroMQ and over shared memory (the default link on this machine)."""
     config = tiny_config(tmp_path)
     failures = []
     for run in range(RUNS):
@@ -50,6 +52,8 @@ def test_twenty_realtime_starts_over_zeromq_without_a_watchdog_trip(tmp_path):
                 "realtime",
                 "--controller",
                 "idc",
+                "--transport",
+                transport,
                 "--log",
                 str(log_path),
             ],

@@ -202,6 +202,56 @@ def test_a_frozen_emulator_never_blocks_a_send_and_takes_the_latest_outputs(shm_
     link.close()
 
 
+SLOW_SERVER = """
+import sys, time
+import numpy as np
+from drive_emulator.config import load_emulator_config
+from drive_emulator.emulator import DriveEmulator
+from drive_emulator.shm_server import ShmServer
+from hil.config import load_scenario
+
+scenario = load_scenario()
+emulator = DriveEmulator(load_emulator_config(scenario.emulator_path))
+step = emulator.step
+def slow_step():  # a plant step longer than the period: the server is always behind its clock
+    step()
+    time.sleep(0.0015)
+emulator.step = slow_step
+server = ShmServer(emulator, sys.argv[1], clock="realtime")
+server.install_signal_handlers()
+print("ready", flush=True)
+try:
+    server.serve()
+finally:
+    server.close()
+"""
+
+
+def test_a_real_time_server_behind_its_clock_still_answers_every_request():
+    """Real time, each plant step 1.5 ms: the server's ticks are always due. It answers what came
+    before each step, as the ZeroMQ server does (before: it stepped back to back and answered
+    nothing, and a run lost its bus: CI saw 80 ms without an answer)."""
+    endpoint = f"shm://hil-test-slow-{uuid.uuid4().hex[:8]}"
+    process = subprocess.Popen(
+        [sys.executable, "-c", SLOW_SERVER, endpoint],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+    )
+    try:
+        assert process.stdout.readline().strip() == "ready", process.stderr.read()
+        link = ShmLink(endpoint, timeout_s=5.0)
+        link.open()
+        link.answer_timeout_s = 0.02  # the real-time loop's 20 periods
+        for _ in range(50):
+            link.exchange(pdo.rx_image(N))  # FrameMissed would fail the test
+        link.close()
+    finally:
+        stop(process)
+        segment_path(endpoint).unlink(missing_ok=True)
+
+
 def test_clean_stop_is_link_lost_and_removes_the_segment(shm_emulator):
     process, endpoint = shm_emulator()
     link = ShmLink(endpoint, timeout_s=LONG_TIMEOUT_S)
