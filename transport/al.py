@@ -56,8 +56,8 @@ def al_status_text(code: int) -> str:
 
 def record_out_of_op(entries, al_state, al_status_code) -> list[str]:
     """A short working counter's list of [slave, AL status, AL status code], one per slave out of
-    OP, into a link's per-drive arrays (every other drive OP, code 0; a malformed entry is skipped)
-    → a description of each recorded."""
+    OP, into a link's per-drive arrays (every other drive OP, code 0; a malformed entry is skipped;
+    an empty list: a full counter, every drive OP) → a description of each recorded."""
     al_state[:] = OP
     al_status_code[:] = 0
     described = []

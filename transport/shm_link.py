@@ -481,9 +481,8 @@ class ShmLink:
             raise LinkError(f"{self.endpoint}: emulator refused process data: {error.get('error')}")
         # A full working counter: every drive exchanged process data, so every one is in OP; no
         # answer (FrameMissed above) keeps the last known states.
-        if not self._al_all_op:
-            self.al_state[:] = al.OP
-            self.al_status_code[:] = 0
+        if not self._al_all_op:  # the arrays are rewritten only when they change
+            al.record_out_of_op([], self.al_state, self.al_status_code)
             self._al_all_op = True
         return pdo.copy_image(self._tx_slot)
 

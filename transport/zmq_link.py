@@ -182,8 +182,7 @@ class ZmqLink:
                 expected=expected,
             )
         if not self._al_all_op:  # the arrays are rewritten only when they change
-            self.al_state[:] = al.OP
-            self.al_status_code[:] = 0
+            al.record_out_of_op([], self.al_state, self.al_status_code)
             self._al_all_op = True
         try:
             return pdo.parse_image(reply["tx"], pdo.TXPDO, self.n_drives)
