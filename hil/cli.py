@@ -105,6 +105,7 @@ def cmd_emulate(args) -> int:
                 layout=layout,
                 estop_line=estop,
                 faults=schedule,
+                spin_us=args.spin_us,
             )
         except OSError as error:  # PermissionError (not root), an interface that vanished
             raise ConfigError(f"--ifname {args.ifname!r}: {error}") from None
@@ -638,7 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="US",
         help="--transport shm: spin this long for the next request before sleeping in futex "
-        "(default: 500 in lockstep on two CPUs or more, else 0; 0 on a machine busy with other work)",
+        "(default: 500 in lockstep on two CPUs or more, else 0); --transport ethercat --clock "
+        "realtime: poll the socket in a window this wide around the next cyclic frame instead of "
+        "sleeping (default: 200 on two CPUs or more, else 0); 0 on a machine busy with other work",
     )
     emulate.add_argument("--ifname", help="network interface for --transport ethercat")
     emulate.add_argument(

@@ -12,7 +12,9 @@ exchange ended after the next 1 ms deadline (that deadline is then skipped, not 
 The floor, in the same run and over the same veth pair once the emulator has stopped: a bare
 echo process (raw socket, the frame sent straight back) at the emulator's priority, and on the
 master side a raw socket sending a frame of the LRW's length on the same 1 kHz pacing
-(bench_echo). result["rtt_over_echo_p50"] / ["rtt_over_echo_p99"] are the ratios.
+(bench_echo). result["rtt_over_echo_p50"] / ["rtt_over_echo_p99"] are the ratios. In real time the
+server polls in a window around the next frame (server.REALTIME_SPIN_US); the same echo polling in
+the same window is measured too (result["echo_spinning"], ratios "rtt_over_spinning_echo_*").
 """
 
 from __future__ import annotations
@@ -80,28 +82,37 @@ def _rt_section(rt_priority: int | None):
     return section()
 
 
-def echo_server_main(ifname: str, stop_event, ready_event, rt_priority: int | None) -> None:
-    """The floor's far end: every EtherCAT frame on `ifname` goes straight back (reply MAC)."""
-    import select
-
+def echo_server_main(
+    ifname: str,
+    stop_event,
+    ready_event,
+    rt_priority: int | None,
+    spin_us: float = 0.0,
+    period_s: float = 0.001,
+) -> None:
+    """The floor's far end: every EtherCAT frame on `ifname` goes straight back (reply MAC).
+    `spin_us`: poll in a window this wide around the next frame, as the emulator's server does."""
     from drive_emulator.ethercat.frame import REPLY_SRC_MAC
-    from drive_emulator.ethercat.server import open_socket
+    from drive_emulator.ethercat.server import FrameWait, open_socket
     from hilbase.rt import prepare_realtime
 
     sock = open_socket(ifname)
+    frames = FrameWait(sock, spin_us * 1e-6)
     prepare_realtime(priority=rt_priority)
     buf = bytearray(9216)
     view = memoryview(buf)
     ready_event.set()
     while not stop_event.is_set():
-        if not select.select([sock], [], [], 0.05)[0]:
+        if not frames.wait(0.05):
             continue
         try:
             n = sock.recv_into(buf)
         except BlockingIOError:
             continue
+        arrival_s = time.monotonic()
         buf[6:12] = REPLY_SRC_MAC
         sock.send(view[:n])
+        frames.expect(arrival_s + period_s)
     sock.close()
 
 
@@ -158,7 +169,14 @@ def bench_echo(
     }
 
 
-def echo_veth(master_if: str, emulator_if: str, frame_bytes: int, seconds: float, rt_priority: int | None):
+def echo_veth(
+    master_if: str,
+    emulator_if: str,
+    frame_bytes: int,
+    seconds: float,
+    rt_priority: int | None,
+    spin_us: float = 0.0,
+):
     """bench_echo against an echo process on `emulator_if` (spawned, like the emulator's server)."""
     import multiprocessing as mp
 
@@ -168,7 +186,7 @@ def echo_veth(master_if: str, emulator_if: str, frame_bytes: int, seconds: float
         target=echo_server_main,
         name="hil-ethercat-echo",
         daemon=True,
-        args=(emulator_if, stop, ready, rt_priority),
+        args=(emulator_if, stop, ready, rt_priority, spin_us),
     )
     process.start()
     try:
@@ -240,6 +258,7 @@ def bench_veth(
 ) -> dict:
     """Create a veth pair and a server process, bench, clean up (root only). `rt_priority`:
     SCHED_FIFO for the server (at this priority) and the master (one below)."""
+    from drive_emulator.ethercat.server import default_spin_us
     from drive_emulator.ethercat.testing import VethBus
 
     with VethBus(n_drives=n_drives, clock=clock, rt_priority=rt_priority) as bus:
@@ -251,9 +270,22 @@ def bench_veth(
         # with every drive's outputs and inputs) bounced by a bare echo, as long as the LRW bench.
         lrw_frame_bytes = 14 + 2 + 10 + n_drives * (pdo.RXPDO.itemsize + pdo.TXPDO.itemsize) + 2
         echo = echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority)
+        # The same echo polling in the server's spin window: the floor without the wake-up that the
+        # sleeping echo pays and the server (in real time) no longer does.
+        spin_us = default_spin_us(clock)
+        spinning = (
+            echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority, spin_us)
+            if spin_us
+            else None
+        )
     result["echo"] = echo
     result["rtt_over_echo_p50"] = _ratio(result["rtt_p50_us"], echo["rtt_p50_us"])
     result["rtt_over_echo_p99"] = _ratio(result["rtt_p99_us"], echo["rtt_p99_us"])
+    result["spin_us"] = spin_us
+    result["echo_spinning"] = spinning
+    if spinning is not None:
+        result["rtt_over_spinning_echo_p50"] = _ratio(result["rtt_p50_us"], spinning["rtt_p50_us"])
+        result["rtt_over_spinning_echo_p99"] = _ratio(result["rtt_p99_us"], spinning["rtt_p99_us"])
     result["clock"] = clock
     result["rt_priority"] = rt_priority
     result["server"] = {
@@ -292,6 +324,14 @@ def format_result(e: dict) -> str:
             f"\nfloor, bare raw-socket echo of the same {echo['frame_bytes']}-byte frame on the same pair: "
             f"p50 {echo['rtt_p50_us']:.1f} µs, p99 {echo['rtt_p99_us']:.1f} µs, max {echo['rtt_max_us']:.0f} µs "
             f"({echo['lost']} lost); LRW ÷ echo: p50 {e['rtt_over_echo_p50']:.2f}×, p99 {e['rtt_over_echo_p99']:.2f}×"
+        )
+    spinning = e.get("echo_spinning")
+    if spinning and spinning.get("rtt_p50_us") is not None:
+        line += (
+            f"\nthe same echo polling in the server's {e['spin_us']:.0f} µs spin window: p50 "
+            f"{spinning['rtt_p50_us']:.1f} µs, p99 {spinning['rtt_p99_us']:.1f} µs "
+            f"({spinning['lost']} lost); LRW ÷ it: p50 {e['rtt_over_spinning_echo_p50']:.2f}×, "
+            f"p99 {e['rtt_over_spinning_echo_p99']:.2f}×"
         )
     return line
 

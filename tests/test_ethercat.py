@@ -296,6 +296,13 @@ def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pai
     echo = result["echo"]
     assert echo["cycles"] > 100 and echo["lost"] < echo["cycles"] // 10 and echo["frame_bytes"] == 160
     assert result["rtt_over_echo_p50"] == result["rtt_p50_us"] / echo["rtt_p50_us"]
+    # and the same echo polling in the server's real-time spin window (on two CPUs or more)
+    spinning = result["echo_spinning"]
+    if len(os.sched_getaffinity(0)) >= 2:
+        assert result["spin_us"] == 200.0 and spinning["cycles"] > 100 and spinning["lost"] < 10
+        assert result["rtt_over_spinning_echo_p50"] == result["rtt_p50_us"] / spinning["rtt_p50_us"]
+    else:
+        assert result["spin_us"] == 0.0 and spinning is None
     print("\n" + format_result(result))
 
 

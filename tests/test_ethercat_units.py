@@ -926,3 +926,44 @@ def test_realtime_dc_drive_whose_sync0_is_switched_off_in_op_reports_a_fatal_syn
     status, _, code = struct.unpack("<HHH", m.fprd(0x1002, 0x0130, 6)[0])
     assert (status, code) == (SAFEOP | 0x10, 0x002C)
     assert m.fprd(0x1001, 0x0130, 1)[0] == bytes([OP])  # the others still run on theirs
+
+
+def test_frame_wait_polls_only_inside_the_window_around_the_expected_frame():
+    """The real-time server's wait (server.FrameWait): select before and after the window, polls
+    (select with no timeout) inside it, never returns before its timeout without a frame, and
+    returns at once when one is waiting."""
+    import socket
+    import time
+
+    from drive_emulator.ethercat.server import FrameWait
+
+    a, b = socket.socketpair()
+    try:
+        frames = FrameWait(a, spin_s=0.02)
+        timeouts: list[float] = []
+        select = frames.select
+        frames.select = lambda timeout_s: timeouts.append(timeout_s) or select(timeout_s)
+        t0 = time.monotonic()
+        assert not frames.wait(0.01)  # no window yet: one sleep
+        assert time.monotonic() - t0 >= 0.01 and timeouts == [0.01]
+
+        timeouts.clear()
+        frames.expect(time.monotonic() + 0.02)  # window [+10 ms, +30 ms]
+        t0 = time.monotonic()
+        assert not frames.wait(0.005)  # ends before the window: one sleep
+        assert timeouts == [0.005]
+
+        timeouts.clear()
+        assert not frames.wait(0.04)  # sleeps to the window, polls through it, sleeps the rest
+        elapsed = time.monotonic() - t0
+        assert elapsed >= 0.045
+        polls = [t for t in timeouts if t == 0.0]
+        assert len(polls) > 10 and timeouts[0] > 0 and timeouts[-1] > 0, timeouts[:3] + timeouts[-3:]
+
+        b.send(b"frame")
+        frames.expect(time.monotonic())  # inside the window with a frame waiting: at once
+        assert frames.wait(1.0)
+        assert FrameWait(a, spin_s=0.0).wait(1.0)  # no spin: a plain select
+    finally:
+        a.close()
+        b.close()

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import struct
 import time
 from collections import Counter
 
@@ -73,6 +74,7 @@ DUPLICATE_WINDOW_S = 0.5
 MAX_PLANS = 64  # logical (address, length) pairs whose plans are kept; SOEM uses one or two
 WATCHDOG_CHECK_S = 0.001
 COUNTER_OF_CMD = {c.value: f"cmd:{c.name}" for c in Cmd}
+WKC = struct.Struct("<H")
 DC_TIME_BYTES = 8  # SOEM's FRMW of the reference clock's system time (0x0910) in a process-data frame
 
 
@@ -88,9 +90,12 @@ class FramePlan:
     headers: tuple  # (start, end, bytes): every header byte of the frame but the datagrams' indices
     datagrams: list  # parsed from the first frame of this shape (only cmd and offsets are used)
     counters: tuple  # a stats key per datagram
-    # per datagram: (wkc offset, counts the writes add, reads as (esc, ((sm or None, phys, end,
-    # start, stop in the frame), ...)): +1 per ESC that read), in datagram order
-    answers: tuple
+    # The reply, resolved when planned (the plan dies with any AL state or SM change that would
+    # alter it): input SM bytes copied as (esc memory, phys, end, start, stop in the frame); the DC
+    # time the FRMW's reader reports, as (esc, start); per datagram (wkc offset, counts added)
+    copies: tuple
+    clock_reads: tuple
+    counts: tuple
     # deferred, in datagram order: ("logical", ((esc, ((sm, phys, end, start, stop), ...)), ...)) or
     # ("dc", ((esc, start, stop, from_reply), ...)): the DC time write of the ESCs the FRMW passes
     writes: tuple
@@ -330,8 +335,9 @@ class EscChain:
         the chain's clock); default now."""
         self.finish_frame()
         self.stats["frames"] += 1
+        request = bytes(frame)
         plan = self._frame_plan
-        if plan is not None and not self._same_shape(plan, frame):
+        if plan is not None and not self._same_shape(plan, request):
             plan = None
         if plan is not None:  # the same headers as a frame that parsed: the same datagrams
             datagrams = plan.datagrams
@@ -345,7 +351,6 @@ class EscChain:
                 self.stats["malformed"] += 1
                 self.stats[f"malformed:{error.reason}"] += 1
                 return None
-        request = bytes(frame)
         self.reply_delay_s = 0.0
         if self.faults is not None and self._injected_loss(datagrams):
             self.stats["injected_drops"] += 1
@@ -392,11 +397,11 @@ class EscChain:
 
     # -- planned frames ---------------------------------------------------------------------------
     @staticmethod
-    def _same_shape(plan: FramePlan, frame) -> bool:
-        if len(frame) != plan.length:
+    def _same_shape(plan: FramePlan, request: bytes) -> bool:
+        if len(request) != plan.length:
             return False
-        for start, end, expected in plan.headers:
-            if frame[start:end] != expected:
+        for start, _end, expected in plan.headers:
+            if not request.startswith(expected, start):
                 return False
         return True
 
@@ -404,7 +409,7 @@ class EscChain:
         """A plan for a frame of process data: logical datagrams whose writes all go to the output
         SMs and whose reads all come from other SMs, and the FRMW of the DC time read by one ESC.
         None for any other frame (it is walked datagram by datagram)."""
-        answers, writes = [], []
+        copies, clock_reads, counts, writes = [], [], [], []
         written: list = []  # (esc, start, end) of every write the frame defers: no read may see one
         headers = [(12, 16, request[12:16])]  # EtherType and EtherCAT header
         for d in datagrams:
@@ -416,7 +421,8 @@ class EscChain:
                 if planned is None:
                     return None
                 added, reads, logical_writes = planned
-                answers.append((d.wkc_offset, added, reads))
+                copies.extend(reads)
+                counts.append((d.wkc_offset, added))
                 if logical_writes:
                     writes.append(("logical", logical_writes))
             elif (
@@ -431,8 +437,8 @@ class EscChain:
                 if len(readers) != 1:
                     return None
                 reader = readers[0]
-                reads = ((reader, ((None, REG_DC_SYSTIME, REG_DC_SYSTIME + DC_TIME_BYTES, start, stop),)),)
-                answers.append((d.wkc_offset, len(self.escs) - 1, reads))
+                clock_reads.append((reader, start))
+                counts.append((d.wkc_offset, len(self.escs)))  # the reader's read, the others' writes
                 # ESCs before the reader write what the master sent, those after it the reference time
                 dc = tuple(
                     (esc, start, stop, esc.position > reader.position)
@@ -449,13 +455,16 @@ class EscChain:
             tuple(headers),
             datagrams,
             tuple(COUNTER_OF_CMD[d.cmd] for d in datagrams),
-            tuple(answers),
+            tuple(copies),
+            tuple(clock_reads),
+            tuple(counts),
             tuple(writes),
         )
 
     def _plan_logical(self, d: fr.Datagram, start: int, written: list):
-        """(counts the writes add, reads, writes) of one logical datagram, or None if a write would
-        not go to an output SM of an ESC in OP or a read would not come from another SM."""
+        """(counts the datagram adds, its copies from input SMs, its writes) of one logical
+        datagram, or None if a write would not go to an output SM of an ESC in OP or a read would
+        not come from another SM. An input SM answers in SAFE-OP and OP (Esc._sm_read)."""
         write_plan, read_plan = self._plan(d.logical, d.length)
         added, writes = 0, []
         if d.cmd != Cmd.LRD:
@@ -472,10 +481,10 @@ class EscChain:
                 if resolved:
                     added += inc
                 writes.append((esc, tuple(resolved)))
-        reads = []
+        copies = []
         if d.cmd != Cmd.LWR:
             for esc, pieces in read_plan:
-                resolved = []
+                answers = esc.state in (SAFEOP, OP)
                 for phys, s, e in pieces:
                     end = phys + e - s
                     sm = esc.sm_at(phys, end) if end <= MEM_SIZE and phys >= PROCESS_RAM else None
@@ -483,29 +492,24 @@ class EscChain:
                         return None  # only the input SMs, which no write of the frame touches
                     if any(w is esc and phys < w_end and w_phys < end for w, w_phys, w_end in written):
                         return None
-                    resolved.append((sm, phys, end, start + s, start + e))
-                reads.append((esc, tuple(resolved)))
-        return added, tuple(reads), tuple(writes)
+                    if answers:
+                        copies.append((esc.mem, phys, end, start + s, start + e))
+                added += bool(pieces) and answers
+        return added, copies, tuple(writes)
 
     def _answer(self, plan: FramePlan, buf: bytearray) -> None:
         """A planned frame's reply: reads into `buf` and working counters (the writes: finish_frame)."""
         stats = self.stats
         for key in plan.counters:
             stats[key] += 1
-        for wkc_offset, added, reads in plan.answers:
-            wkc = (buf[wkc_offset] | buf[wkc_offset + 1] << 8) + added
-            for esc, pieces in reads:
-                hit = False
-                for sm, phys, end, s, e in pieces:
-                    data = esc.read(phys, end - phys) if sm is None else esc._sm_read(sm, phys, end)
-                    if data is not None:
-                        buf[s:e] = data
-                        hit = True
-                if hit:
-                    wkc += 1
-            wkc &= 0xFFFF
-            buf[wkc_offset] = wkc & 0xFF
-            buf[wkc_offset + 1] = wkc >> 8
+        for mem, phys, end, s, e in plan.copies:
+            buf[s:e] = mem[phys:end]
+        for esc, s in plan.clock_reads:  # as Esc.read of 0x0910: the time the frame passes it
+            struct.pack_into("<Q", esc.mem, REG_DC_SYSTIME, esc.system_time_ns())
+            buf[s : s + DC_TIME_BYTES] = esc.mem[REG_DC_SYSTIME : REG_DC_SYSTIME + DC_TIME_BYTES]
+        for wkc_offset, added in plan.counts:
+            (wkc,) = WKC.unpack_from(buf, wkc_offset)
+            WKC.pack_into(buf, wkc_offset, (wkc + added) & 0xFFFF)
         stats["planned_frames"] += 1
 
     def _finish_planned(self, plan: FramePlan, request: bytes, reply: bytes, now: float) -> None:

@@ -22,7 +22,9 @@ Injected faults (faults.py) reach the chain; a delayed reply is held here until 
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import select
 import socket
 import struct
@@ -34,11 +36,24 @@ from drive_emulator.ethercat.frame import ETHERTYPE_ECAT
 log = logging.getLogger("hil.ethercat")
 LOCKSTEP_POLL_S = 0.002
 RCVBUF_BYTES = 1 << 20
-# Kernel receive timestamps (Linux include/uapi/asm-generic/socket.h; not in Python's socket
-# module): when a frame reached the interface, so the ESCs see it then, not when Python woke up.
-SO_TIMESTAMPNS = 35
-SCM_TIMESTAMPNS = SO_TIMESTAMPNS
+# The kernel's receive time of the last frame read (Linux include/uapi/asm-generic/sockios.h; not
+# in Python's socket module): when a frame reached the interface, so the ESCs see it then, not when
+# Python woke up. Asked for with an ioctl after recv_into: measured 6 µs cheaper a frame on the
+# 2-core VM than recvmsg_into with SO_TIMESTAMPNS ancillary data (16 against 22 µs, p50).
+SIOCGSTAMPNS = 0x8907
 TIMESPEC = struct.Struct("<qq")
+# Real time: around the next cyclic frame (one period after the last) the server polls the socket
+# instead of sleeping in select: a sleeping thread took 40-50 µs to run again after a frame arrived
+# on the 2-core VM, which every frame's round trip paid (README). A window of this width, half of it
+# before the frame is due; 0 sleeps at once. Only on two CPUs or more (on one, the spin would keep
+# the master from sending the frame it waits for).
+REALTIME_SPIN_US = 200.0
+
+
+def default_spin_us(clock: str) -> float:
+    """The server's spin window when none is given: REALTIME_SPIN_US in real time on two CPUs or
+    more, else 0 (lockstep: the master waits for each reply, there is no cycle to expect)."""
+    return REALTIME_SPIN_US if clock == "realtime" and len(os.sched_getaffinity(0)) >= 2 else 0.0
 
 
 def open_socket(ifname: str) -> socket.socket:
@@ -49,13 +64,49 @@ def open_socket(ifname: str) -> socket.socket:
         raise PermissionError("raw EtherCAT socket needs CAP_NET_RAW (run as root)") from None
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
-        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         sock.bind((ifname, ETHERTYPE_ECAT))
     except OSError as error:
         sock.close()
         raise OSError(f"cannot bind an EtherCAT socket to {ifname!r}: {error}") from None
     sock.setblocking(False)
     return sock
+
+
+class FrameWait:
+    """Waits for a frame on a socket: sleeping in select, but polling while a window of `spin_s`
+    is open around the frame expected next (half of it before; REALTIME_SPIN_US)."""
+
+    def __init__(self, sock: socket.socket, spin_s: float):
+        self.sock = sock
+        self.spin_s = spin_s
+        self._from_s = self._until_s = 0.0
+
+    def expect(self, due_s: float) -> None:
+        """The next frame is due at `due_s` (monotonic s): open the window around it."""
+        if self.spin_s:
+            self._from_s = due_s - self.spin_s / 2
+            self._until_s = self._from_s + self.spin_s
+
+    def select(self, timeout_s: float) -> bool:
+        try:
+            readable, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            return False
+        return bool(readable)
+
+    def wait(self, timeout_s: float) -> bool:
+        """Whether a frame is waiting, within `timeout_s`."""
+        now = time.monotonic()
+        end = now + timeout_s
+        if now >= self._until_s or end <= self._from_s:
+            return self.select(timeout_s)
+        if now < self._from_s and self.select(self._from_s - now):
+            return True
+        stop = min(end, self._until_s)
+        while time.monotonic() < stop:
+            if self.select(0.0):
+                return True
+        return end > stop and self.select(end - time.monotonic())
 
 
 class EthercatServer:
@@ -69,9 +120,13 @@ class EthercatServer:
         layout=None,
         estop_line=None,
         faults=None,
+        spin_us: float | None = None,
     ):
         if clock not in CLOCKS:
             raise ValueError(f"clock = {clock!r}; expected one of {CLOCKS}")
+        spin_us = default_spin_us(clock) if spin_us is None else spin_us
+        if not spin_us >= 0:
+            raise ValueError(f"spin_us must be >= 0, got {spin_us}")
         self.emulator = emulator
         self.ifname = ifname
         self.clock = clock
@@ -88,7 +143,9 @@ class EthercatServer:
         self.sock = open_socket(ifname)
         self.stop_requested = False
         self._buf = bytearray(9216)  # a jumbo frame is received whole (and then rejected as malformed)
-        self._ancillary_size = socket.CMSG_SPACE(TIMESPEC.size)
+        self._stamp = bytearray(TIMESPEC.size)
+        self._frames = FrameWait(self.sock, spin_us * 1e-6)
+        self._last_arrival_s = 0.0
 
     @property
     def stats(self):
@@ -100,7 +157,7 @@ class EthercatServer:
         view = memoryview(self._buf)
         while served < limit:
             try:
-                n, ancillary, _flags, _address = self.sock.recvmsg_into([self._buf], self._ancillary_size)
+                n = self.sock.recv_into(self._buf)
             except BlockingIOError:
                 break
             except InterruptedError:
@@ -117,7 +174,8 @@ class EthercatServer:
                 time.sleep(0.01)
                 break
             served += 1
-            reply = self.chain.handle_frame(view[:n], arrival_s=self._arrival_s(ancillary))
+            self._last_arrival_s = arrival_s = self._arrival_s()
+            reply = self.chain.handle_frame(view[:n], arrival_s=arrival_s)
             if reply is not None and self.chain.reply_delay_s:
                 self._delayed.append((time.monotonic() + self.chain.reply_delay_s, reply))
             elif reply is not None:
@@ -129,15 +187,18 @@ class EthercatServer:
             self.chain.finish_frame()  # the plant's work once the reply is on the wire
         return served
 
-    @staticmethod
-    def _arrival_s(ancillary) -> float | None:
-        """The kernel's receive time on the monotonic clock (None without one)."""
-        for level, kind, data in ancillary:
-            if level == socket.SOL_SOCKET and kind == SCM_TIMESTAMPNS and len(data) >= TIMESPEC.size:
-                seconds, nanoseconds = TIMESPEC.unpack_from(data)
-                now_monotonic, now_wall = time.monotonic(), time.time()
-                return min(now_monotonic, seconds + nanoseconds * 1e-9 - now_wall + now_monotonic)
-        return None
+    def _arrival_s(self) -> float:
+        """The kernel's receive time of the frame just read, on the monotonic clock (now if the
+        kernel has none: the first frame, whose ioctl switches the socket's timestamps on)."""
+        now_monotonic = time.monotonic()
+        try:
+            fcntl.ioctl(self.sock, SIOCGSTAMPNS, self._stamp)
+        except OSError:  # ENOENT: no timestamp yet
+            return now_monotonic
+        seconds, nanoseconds = TIMESPEC.unpack(self._stamp)
+        if not seconds:
+            return now_monotonic
+        return min(now_monotonic, seconds + nanoseconds * 1e-9 - time.time() + now_monotonic)
 
     def _send_delayed(self) -> float:
         """Send the held replies that are due; → seconds until the next one (1 s if none)."""
@@ -150,11 +211,12 @@ class EthercatServer:
         return self._delayed[0][0] - now if self._delayed else 1.0
 
     def _wait(self, timeout_s: float) -> bool:
-        try:
-            readable, _, _ = select.select([self.sock], [], [], max(0.0, timeout_s))
-        except InterruptedError:
-            return False
-        return bool(readable)
+        return self._frames.wait(timeout_s)
+
+    def _expect_next_frame(self) -> None:
+        """A cyclic frame just came: the next is due one period after it (the master's cycle is
+        the plant's period)."""
+        self._frames.expect(self._last_arrival_s + self.emulator.period_s)
 
     def serve(self, stop_event=None) -> dict:
         """Serve until stop(), `stop_event.is_set()` or a signal (install_signal_handlers)."""
@@ -179,7 +241,10 @@ class EthercatServer:
             if remaining_ns > 0:
                 if self._wait(min(remaining_ns / 1e9, due_s, sync0_in_s)):
                     self._serve_pending(limit=8)
-                    if chain.take_fresh_outputs() and deadline_ns - time.monotonic_ns() <= period_ns:
+                    fresh = chain.take_fresh_outputs()
+                    if fresh:
+                        self._expect_next_frame()
+                    if fresh and deadline_ns - time.monotonic_ns() <= period_ns:
                         # Answered; now the period that is due before the next frame, at most one
                         # period early: the drives work between frames (a frame then does not
                         # wait for a plant step), and the plant still steps once per tick.
@@ -223,12 +288,14 @@ def serve_ethercat(
     layout=None,
     estop_line=None,
     faults=None,
+    spin_us: float | None = None,
 ) -> dict:
     """Serve `emulator` on `ifname` until stopped; returns the counters (frames, replies, malformed,
     duplicates, plant_steps, skipped_ticks, watchdog_trips, ...). `description`: the drive profile
     (a DeviceDescription, e.g. from esi.load_esi; default the CST drive); `layout`: slave kinds in bus
     order (device.load_bus_layout; default one drive per joint); `estop_line`: the I/O terminal's
-    e-stop input (anything with is_set()). `ready_event` (optional) is set
+    e-stop input (anything with is_set()); `spin_us`: the real-time spin window (default_spin_us
+    when None). `ready_event` (optional) is set
     once the socket is bound. The process's garbage collector is frozen and disabled for the loop
     (hilbase.rt.prepare_realtime); `rt_priority` also asks for SCHED_FIFO at that priority (root)."""
     server = EthercatServer(
@@ -240,6 +307,7 @@ def serve_ethercat(
         layout=layout,
         estop_line=estop_line,
         faults=faults,
+        spin_us=spin_us,
     )
     if install_signal_handlers:
         server.install_signal_handlers()
