@@ -641,7 +641,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="--transport shm: spin this long for the next request before sleeping in futex "
         "(default: 500 in lockstep on two CPUs or more, else 0); --transport ethercat --clock "
         "realtime: poll the socket in a window this wide around the next cyclic frame instead of "
-        "sleeping (default: 200 on two CPUs or more, else 0); 0 on a machine busy with other work",
+        "sleeping (default: 200 with --rt-priority on two CPUs or more, else 0); 0 on a machine "
+        "busy with other work",
     )
     emulate.add_argument("--ifname", help="network interface for --transport ethercat")
     emulate.add_argument(
@@ -849,7 +850,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="measure the 1 kHz loop: real time vs cyclictest, lockstep speed, the parts",
         description="In one run on this machine: (a) a real-time run of --seconds against the emulator "
         "process, (b) cyclictest beside it (rt-tests: apt-get install rt-tests; null if "
-        "missing), (c) lockstep speed in-process and over ZeroMQ, (d) controller step per "
+        "missing), (c) lockstep speed in-process, over shared memory and over ZeroMQ, (d) controller step per "
         "law, plant step, exchange round trip. --transport ethercat (root): LRW round trip "
         "with 6 drives on a veth pair hil creates and removes.",
     )

@@ -272,7 +272,7 @@ def bench_veth(
         echo = echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority)
         # The same echo polling in the server's spin window: the floor without the wake-up that the
         # sleeping echo pays and the server (in real time) no longer does.
-        spin_us = default_spin_us(clock)
+        spin_us = default_spin_us(clock, rt_priority)
         spinning = (
             echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority, spin_us)
             if spin_us
@@ -298,6 +298,7 @@ def bench_veth(
             "plant_steps",
             "skipped_ticks",
             "watchdog_trips",
+            "cpu_s",  # the server's CPU time over the bus session (bring-up and bench), spin included
         )
     }
     return result

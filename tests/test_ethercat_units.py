@@ -967,3 +967,14 @@ def test_frame_wait_polls_only_inside_the_window_around_the_expected_frame():
     finally:
         a.close()
         b.close()
+
+
+def test_the_server_spins_by_default_only_in_real_time_at_a_real_time_priority_on_two_cpus():
+    import os
+
+    from drive_emulator.ethercat.server import REALTIME_SPIN_US, default_spin_us
+
+    two_cpus = len(os.sched_getaffinity(0)) >= 2
+    assert default_spin_us("realtime", 80) == (REALTIME_SPIN_US if two_cpus else 0.0)
+    assert default_spin_us("realtime", None) == 0.0  # SCHED_OTHER: a spinner loses its wake-ups
+    assert default_spin_us("lockstep", 80) == 0.0  # no cycle to expect

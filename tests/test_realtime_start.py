@@ -238,13 +238,16 @@ def judge_ethercat_run(code: int, stderr: str, log, wire_trips: list[str], gap_s
     os.environ.get("HIL_REALTIME_SOAK") != "1" or os.geteuid() != 0,
     reason="opt-in soak (HIL_REALTIME_SOAK=1, as root: veth pairs, raw sockets); see the comment above",
 )
-def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_path):
+@pytest.mark.parametrize("emulator_priority", [None, 79], ids=["emulator-sched-other", "emulator-fifo-79"])
+def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_path, emulator_priority):
     """On the wire: in the second after the OP request no gap of 10 ms between master frames (the SM
     watchdog is 100 ms; before, 100-112 ms of SDO traffic and gc followed OP), and no run trips a
     watchdog: neither the drives' SM watchdog (AL 0x001B, which the emulator logs) while the run's
     master sends frames, nor a drive's 0x8130. A run the skipped-tick supervisor ended (exit 5:
     this shared VM did not hold the 1 ms cycle; the drives stopped safely) counts as finished
-    without a trip; such runs are counted and printed. Any other exit fails."""
+    without a trip; such runs are counted and printed. Any other exit fails. The emulator without
+    a real-time priority, and at SCHED_FIFO 79 below the loop's 80 (hil run's emulator priority),
+    where it polls for each frame (server.REALTIME_SPIN_US)."""
     import signal
     import time
     import uuid
@@ -259,7 +262,8 @@ def test_twenty_realtime_starts_over_ethercat_keep_frames_flowing_after_op(tmp_p
     def start_emulator():
         emulator = subprocess.Popen(
             [sys.executable, "-m", "hil.cli", "emulate", "--transport", "ethercat", "--ifname", drives_if]
-            + ["--clock", "realtime"],
+            + ["--clock", "realtime"]
+            + ([] if emulator_priority is None else ["--rt-priority", str(emulator_priority)]),
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             text=True,

@@ -45,15 +45,18 @@ TIMESPEC = struct.Struct("<qq")
 # Real time: around the next cyclic frame (one period after the last) the server polls the socket
 # instead of sleeping in select: a sleeping thread took 40-50 µs to run again after a frame arrived
 # on the 2-core VM, which every frame's round trip paid (README). A window of this width, half of it
-# before the frame is due; 0 sleeps at once. Only on two CPUs or more (on one, the spin would keep
-# the master from sending the frame it waits for).
+# before the frame is due; 0 sleeps at once. By default only at a real-time priority (a spinning
+# SCHED_OTHER process loses its wake-up preference to the other work on its CPU) and on two CPUs
+# or more (on one, the spin would keep the master from sending the frame it waits for).
 REALTIME_SPIN_US = 200.0
 
 
-def default_spin_us(clock: str) -> float:
-    """The server's spin window when none is given: REALTIME_SPIN_US in real time on two CPUs or
-    more, else 0 (lockstep: the master waits for each reply, there is no cycle to expect)."""
-    return REALTIME_SPIN_US if clock == "realtime" and len(os.sched_getaffinity(0)) >= 2 else 0.0
+def default_spin_us(clock: str, rt_priority: int | None) -> float:
+    """The server's spin window when none is given: REALTIME_SPIN_US in real time at a SCHED_FIFO
+    priority on two CPUs or more, else 0 (lockstep: the master waits for each reply, there is no
+    cycle to expect)."""
+    realtime = clock == "realtime" and rt_priority is not None
+    return REALTIME_SPIN_US if realtime and len(os.sched_getaffinity(0)) >= 2 else 0.0
 
 
 def open_socket(ifname: str) -> socket.socket:
@@ -120,11 +123,10 @@ class EthercatServer:
         layout=None,
         estop_line=None,
         faults=None,
-        spin_us: float | None = None,
+        spin_us: float = 0.0,
     ):
         if clock not in CLOCKS:
             raise ValueError(f"clock = {clock!r}; expected one of {CLOCKS}")
-        spin_us = default_spin_us(clock) if spin_us is None else spin_us
         if not spin_us >= 0:
             raise ValueError(f"spin_us must be >= 0, got {spin_us}")
         self.emulator = emulator
@@ -221,6 +223,7 @@ class EthercatServer:
     def serve(self, stop_event=None) -> dict:
         """Serve until stop(), `stop_event.is_set()` or a signal (install_signal_handlers)."""
         chain = self.chain
+        cpu_start_s = time.process_time()
         period_ns = int(round(self.emulator.period_s * 1e9))
         deadline_ns = time.monotonic_ns() + period_ns
         log.info("EtherCAT: %d ESCs on %s, clock %s", chain.n, self.ifname, self.clock)
@@ -260,7 +263,11 @@ class EthercatServer:
             self._serve_pending(limit=8)  # what is queued first: then the watchdogs judge the master
             chain.step_plant()
             chain.poll()
-        return {**chain.stats, **{k: sum(v) for k, v in chain.sync_counters().items()}}
+        return {
+            **chain.stats,
+            **{k: sum(v) for k, v in chain.sync_counters().items()},
+            "cpu_s": time.process_time() - cpu_start_s,  # what serving cost, spin included
+        }
 
     def stop(self) -> None:
         self.stop_requested = True
@@ -294,8 +301,8 @@ def serve_ethercat(
     duplicates, plant_steps, skipped_ticks, watchdog_trips, ...). `description`: the drive profile
     (a DeviceDescription, e.g. from esi.load_esi; default the CST drive); `layout`: slave kinds in bus
     order (device.load_bus_layout; default one drive per joint); `estop_line`: the I/O terminal's
-    e-stop input (anything with is_set()); `spin_us`: the real-time spin window (default_spin_us
-    when None). `ready_event` (optional) is set
+    e-stop input (anything with is_set()); `spin_us`: the real-time spin window (None:
+    default_spin_us, on with `rt_priority`). `ready_event` (optional) is set
     once the socket is bound. The process's garbage collector is frozen and disabled for the loop
     (hilbase.rt.prepare_realtime); `rt_priority` also asks for SCHED_FIFO at that priority (root)."""
     server = EthercatServer(
@@ -307,7 +314,7 @@ def serve_ethercat(
         layout=layout,
         estop_line=estop_line,
         faults=faults,
-        spin_us=spin_us,
+        spin_us=default_spin_us(clock, rt_priority) if spin_us is None else spin_us,
     )
     if install_signal_handlers:
         server.install_signal_handlers()
