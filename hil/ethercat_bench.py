@@ -319,21 +319,22 @@ def format_result(e: dict) -> str:
         f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
         f"WKC errors {e['wkc_errors']}"
     )
-    echo = e.get("echo")
-    if echo and echo.get("rtt_p50_us") is not None:
-        line += (
-            f"\nfloor, bare raw-socket echo of the same {echo['frame_bytes']}-byte frame on the same pair: "
-            f"p50 {echo['rtt_p50_us']:.1f} µs, p99 {echo['rtt_p99_us']:.1f} µs, max {echo['rtt_max_us']:.0f} µs "
-            f"({echo['lost']} lost); LRW ÷ echo: p50 {e['rtt_over_echo_p50']:.2f}×, p99 {e['rtt_over_echo_p99']:.2f}×"
-        )
-    spinning = e.get("echo_spinning")
-    if spinning and spinning.get("rtt_p50_us") is not None:
-        line += (
-            f"\nthe same echo polling in the server's {e['spin_us']:.0f} µs spin window: p50 "
-            f"{spinning['rtt_p50_us']:.1f} µs, p99 {spinning['rtt_p99_us']:.1f} µs "
-            f"({spinning['lost']} lost); LRW ÷ it: p50 {e['rtt_over_spinning_echo_p50']:.2f}×, "
-            f"p99 {e['rtt_over_spinning_echo_p99']:.2f}×"
-        )
+    floors = (
+        ("echo", "floor, bare raw-socket echo of the same frame on the same pair", "rtt_over_echo"),
+        (
+            "echo_spinning",
+            f"the same echo polling in the server's {e.get('spin_us', 0):.0f} µs spin window",
+            "rtt_over_spinning_echo",
+        ),
+    )
+    for key, title, ratio in floors:
+        echo = e.get(key)
+        if echo and echo.get("rtt_p50_us") is not None:
+            line += (
+                f"\n{title} ({echo['frame_bytes']} bytes): p50 {echo['rtt_p50_us']:.1f} µs, "
+                f"p99 {echo['rtt_p99_us']:.1f} µs, max {echo['rtt_max_us']:.0f} µs ({echo['lost']} lost); "
+                f"LRW ÷ it: p50 {e[ratio + '_p50']:.2f}×, p99 {e[ratio + '_p99']:.2f}×"
+            )
     return line
 
 
