@@ -31,7 +31,9 @@ q0 = lo + (hi − lo)·sigmoid(p_i). The cost is log cond(W_b) of the stacked ba
 coarse grid of ``cost_samples`` points over one period. A few random starts are evaluated, the best
 ones refined with L-BFGS-B (finite-difference gradient; a refinement stops when the best cond has
 improved by < 0.1 % over ``stall_iterations`` iterations — cond is a min-max of singular values, so
-its minimum sits on a kink where L-BFGS line searches stall), within a wall-clock budget.
+its minimum sits on a kink where L-BFGS line searches stall), within a budget of cost evaluations
+(the same result on any machine) and, if given, of wall-clock time (a result that then depends on
+the machine's speed: meta["stopped_by"] == "time").
 """
 
 from __future__ import annotations
@@ -380,7 +382,8 @@ def optimise_excitation(
     random_starts: int = 16,
     refine: int = 2,
     max_iterations: int = 100,
-    time_budget_s: float = 20.0,
+    max_evaluations: int | None = None,
+    time_budget_s: float | None = None,
     stall_iterations: int = 5,
     cost_samples: int = 200,
     progress: Callable[[dict[str, Any]], None] | None = None,
@@ -388,7 +391,9 @@ def optimise_excitation(
     """Fourier excitation minimising cond(W_b) within ``limits`` (module docstring).
 
     ``model``: RigidBodyModel or pinocchio model (kinematics + structure; parameter values do not
-    matter for the base regressor). ``progress(info)`` is called with info = {"stage", "iteration",
+    matter for the base regressor). ``max_evaluations`` / ``time_budget_s``: stop after this many
+    cost evaluations / seconds (None: no bound), keeping the best so far; meta["stopped_by"] is
+    "evaluations" or "time" then. ``progress(info)`` is called with info = {"stage", "iteration",
     "evaluations", "cond", "best_cond", "elapsed_s"}. The result's ``meta`` has the achieved
     condition number, evaluations and time.
     """
@@ -420,8 +425,11 @@ def optimise_excitation(
                 )
 
         def cost(x):
-            if time.perf_counter() - t0 > time_budget_s and best["x"] is not None:
-                raise _Budget
+            if best["x"] is not None:
+                if max_evaluations is not None and state["evals"] >= max_evaluations:
+                    raise _Budget("evaluations")
+                if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+                    raise _Budget("time")
             c = problem.cond(x)
             state["evals"] += 1
             if c < best["cond"]:
@@ -458,8 +466,8 @@ def optimise_excitation(
                     )
                 except _Stall:
                     pass
-        except _Budget:
-            state["stage"] = "budget"
+        except _Budget as budget:
+            state["stage"] = str(budget)
         # final scaling on a 20× finer grid (the optimisation grid can miss a peak by ~1e-5)
         tf = np.linspace(0, 1 / base_frequency_hz, 20 * _FINE_POINTS_PER_PERIOD, endpoint=False)
         a, b, q0 = problem.coefficients(best["x"], problem._basis(tf))

@@ -32,6 +32,10 @@ from hil.cyclelog import CycleLogWriter, read_cycle_log
 from hil.runner import DriveSession, track
 
 SETTLE_S = 0.5
+# The excitation optimisation's budget in cost evaluations: the same excitation on any machine (a
+# wall-clock budget, the default before, stopped it wherever the machine had got to). The shipped
+# scenario's two optimisations converge in 6 836 and 3 811 (50 s and 29 s on the 2-core VM).
+DEFAULT_MAX_EVALUATIONS = 10_000
 FRICTION_KEYS = ("fv1", "fv2", "fc", "fo")
 
 
@@ -101,6 +105,22 @@ def collect(scenario: Scenario, reference: Reference, law, log_path: Path, progr
     )
 
 
+def _positive_int(table: dict, key: str, default: int) -> int:
+    value = table.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"[identification].{key} = {value!r}: expected an integer >= 1")
+    return value
+
+
+def _optional_positive(table: dict, key: str) -> float | None:
+    value = table.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise ConfigError(f"[identification].{key} = {value!r}: expected a number of seconds > 0")
+    return float(value)
+
+
 def run_identification(
     scenario: Scenario, out: Path, log_dir: Path = Path("logs"), progress=None, say=print
 ) -> IdentifyReport:
@@ -120,7 +140,8 @@ def run_identification(
         harmonics=int(table.get("harmonics", 5)),
         base_frequency_hz=float(table.get("base_frequency_hz", 0.1)),
         periods=int(table.get("periods", 2)),
-        time_budget_s=float(table.get("time_budget_s", 40.0)),
+        max_evaluations=_positive_int(table, "max_evaluations", DEFAULT_MAX_EVALUATIONS),
+        time_budget_s=_optional_positive(table, "time_budget_s"),
     )
 
     def optimise(seed_value: int, label: str) -> FourierExcitation:
@@ -138,6 +159,14 @@ def run_identification(
 
     excitation = optimise(seed, "excitation")
     validation_excitation = optimise(seed + 1, "validation excitation")
+    for label, optimised in (("excitation", excitation), ("validation excitation", validation_excitation)):
+        if optimised.meta.get("stopped_by") == "time":
+            say(
+                f"warning: the {label}'s optimisation stopped at [identification].time_budget_s = "
+                f"{options['time_budget_s']:g} s after {optimised.meta['evaluations']} evaluations: the "
+                "model now depends on this machine's speed; max_evaluations alone gives the same "
+                "model on any machine"
+            )
     say(
         f"excitation: {options['harmonics']} harmonics at {options['base_frequency_hz']} Hz, "
         f"{excitation.duration:.0f} s, cond(W_b) = {excitation.meta.get('cond', float('nan')):.1f}"

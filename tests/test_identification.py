@@ -83,6 +83,9 @@ def base(nominal):
         return compute_base_parameters(nominal)
 
 
+OPTIMISATION_EVALUATIONS = 600  # stops the optimisation (it converges after thousands)
+
+
 @pytest.fixture(scope="module")
 def optimised(nominal, limits, base):
     t0 = time.perf_counter()
@@ -96,7 +99,7 @@ def optimised(nominal, limits, base):
         base=base,
         random_starts=6,
         refine=1,
-        time_budget_s=5.0,
+        max_evaluations=OPTIMISATION_EVALUATIONS,
     )
     return exc, time.perf_counter() - t0
 
@@ -187,8 +190,9 @@ def test_fourier_excitation_derivatives_and_rest(limits):
 
 
 def test_optimised_excitation(nominal, limits, base, optimised):
-    exc, elapsed = optimised
-    assert elapsed < 15.0
+    exc, _elapsed = optimised
+    assert exc.meta["stopped_by"] == "evaluations"
+    assert exc.meta["evaluations"] == OPTIMISATION_EVALUATIONS
     exc.check_limits(limits)
     e = exc.extremes(20000)  # one limit active per joint (largest signal-to-noise)
     assert np.all(
@@ -201,6 +205,28 @@ def test_optimised_excitation(nominal, limits, base, optimised):
     c_random = excitation_condition_number(nominal, FourierExcitation.random(limits, seed=0), base)
     assert c < 200 and c < c_random
     assert FourierExcitation.from_dict(json.loads(json.dumps(exc.to_dict()))).to_dict() == exc.to_dict()
+
+
+def test_an_evaluation_budget_gives_the_same_excitation_every_time(nominal, limits, base, optimised):
+    """What a wall-clock budget did not: the same seed and budget, the same coefficients (hil
+    identify's model then depends on the seed alone, not on how fast the machine was)."""
+    again = optimise_excitation(
+        nominal,
+        limits,
+        harmonics=5,
+        base_frequency_hz=0.1,
+        seed=0,
+        periods=2,
+        base=base,
+        random_starts=6,
+        refine=1,
+        max_evaluations=OPTIMISATION_EVALUATIONS,
+    )
+    first, second = (
+        {**e.to_dict(), "meta": {k: v for k, v in e.meta.items() if k != "elapsed_s"}}
+        for e in (optimised[0], again)
+    )
+    assert second == first
 
 
 # ------------------------------------------------------------------------------------ identification

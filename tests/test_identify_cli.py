@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from controller.model_file import load_model_file
 from hil.config import DEFAULT_CONFIG, load_scenario
 
@@ -15,7 +17,7 @@ base = "{base}"
 harmonics = 3
 base_frequency_hz = 0.25
 periods = 1
-time_budget_s = 5.0
+max_evaluations = 600
 """
 
 
@@ -51,3 +53,23 @@ def test_identify_writes_a_model_that_validates_and_the_controllers_load(tmp_pat
     assert len(report["friction_rel_error"]) == 24
     model = load_model_file(out_file, load_scenario(config).urdf_path)
     assert model.n == 6 and model.pin_model.armature.min() > 0.0
+
+
+@pytest.mark.parametrize(
+    "line, bound",
+    [("max_evaluations = 0", "an integer >= 1"), ("time_budget_s = -5", "a number of seconds > 0")],
+)
+def test_identify_refuses_a_bad_budget_naming_the_key_the_value_and_the_bound(tmp_path, line, bound):
+    config = tmp_path / "bad.toml"
+    config.write_text(f'base = "{DEFAULT_CONFIG}"\n[identification]\n{line}\n')
+    out = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "identify", str(config), "--out", str(tmp_path / "m.json")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    key, value = (part.strip() for part in line.split("="))
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert f"[identification].{key} = {value}" in out.stderr and bound in out.stderr, out.stderr
+    assert not (tmp_path / "m.json").exists()
