@@ -86,10 +86,9 @@ def base(nominal):
 OPTIMISATION_EVALUATIONS = 600  # stops the optimisation (it converges after thousands)
 
 
-@pytest.fixture(scope="module")
-def optimised(nominal, limits, base):
-    t0 = time.perf_counter()
-    exc = optimise_excitation(
+def _optimise(nominal, limits, base):
+    """A short optimisation of the shipped excitation's shape, stopped by its evaluation budget."""
+    return optimise_excitation(
         nominal,
         limits,
         harmonics=5,
@@ -101,6 +100,12 @@ def optimised(nominal, limits, base):
         refine=1,
         max_evaluations=OPTIMISATION_EVALUATIONS,
     )
+
+
+@pytest.fixture(scope="module")
+def optimised(nominal, limits, base):
+    t0 = time.perf_counter()
+    exc = _optimise(nominal, limits, base)
     return exc, time.perf_counter() - t0
 
 
@@ -210,18 +215,7 @@ def test_optimised_excitation(nominal, limits, base, optimised):
 def test_an_evaluation_budget_gives_the_same_excitation_every_time(nominal, limits, base, optimised):
     """What a wall-clock budget did not: the same seed and budget, the same coefficients (hil
     identify's model then depends on the seed alone, not on how fast the machine was)."""
-    again = optimise_excitation(
-        nominal,
-        limits,
-        harmonics=5,
-        base_frequency_hz=0.1,
-        seed=0,
-        periods=2,
-        base=base,
-        random_starts=6,
-        refine=1,
-        max_evaluations=OPTIMISATION_EVALUATIONS,
-    )
+    again = _optimise(nominal, limits, base)
     first, second = (
         {**e.to_dict(), "meta": {k: v for k, v in e.meta.items() if k != "elapsed_s"}}
         for e in (optimised[0], again)
