@@ -582,6 +582,14 @@ def cmd_bus_scan(args) -> int:
     return status
 
 
+def microseconds(text: str) -> float:
+    """An argument in µs, >= 0 (argparse names the option in its error)."""
+    value = float(text)
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 µs, got {text}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="hil",
@@ -636,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     emulate.add_argument(
         "--spin-us",
-        type=float,
+        type=microseconds,
         metavar="US",
         help="--transport shm: spin this long for the next request before sleeping in futex "
         "(default: 500 in lockstep on two CPUs or more, else 0); --transport ethercat --clock "

@@ -298,3 +298,14 @@ def test_cycle_logs_identical_over_zmq_and_shm(tmp_path):
         if name not in TIMING_FIELDS:
             assert np.array_equal(a[name], b[name]), f"field {name} differs between zmq and shm"
     assert not np.array_equal(a["q"], a["q_d"])
+
+
+def test_a_negative_spin_is_refused_naming_the_option():
+    out = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "emulate", "--transport", "shm", "--spin-us", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "argument --spin-us: must be >= 0 µs, got -1" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
