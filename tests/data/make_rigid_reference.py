@@ -9,7 +9,8 @@ The cycle log's part (log_digests, log_q_head) was made again when the controlle
 compiled (controller/kernels.py: tanh from libm, M a summed in joint order and a Cholesky solve of
 its own round differently in the last bit, and PPC+STDO's observer carries that into its records),
 with ``--log-only``, which keeps the plant's part (tx, q, qd: the emulator still gives those bit
-for bit).
+for bit); and again, the same way, when configs/arm6/identified.json was rewritten by the code
+that made it (its values moved in the last bits, and so the controller's torques).
 """
 
 from __future__ import annotations
