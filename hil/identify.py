@@ -27,11 +27,12 @@ from controller.measurements import MeasuredSamples
 from controller.model import RigidBodyModel
 from controller.model_file import save_model_file
 from controller.trajectory import Reference, _approach
-from hil.config import ConfigError, Scenario
+from hil.config import ConfigError, Scenario, _integer, _number
 from hil.cyclelog import CycleLogWriter, read_cycle_log
 from hil.runner import DriveSession, track
 
 SETTLE_S = 0.5
+WHERE = "identification"  # the table named in configuration errors
 # The excitation optimisation's budget in cost evaluations: the same excitation on any machine (a
 # wall-clock budget, the default before, stopped it wherever the machine had got to). The shipped
 # scenario's two optimisations converge in 6 836 and 3 811 (50 s and 29 s on the 2-core VM).
@@ -105,22 +106,6 @@ def collect(scenario: Scenario, reference: Reference, law, log_path: Path, progr
     )
 
 
-def _positive_int(table: dict, key: str, default: int) -> int:
-    value = table.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f"[identification].{key} = {value!r}: expected an integer >= 1")
-    return value
-
-
-def _optional_positive(table: dict, key: str) -> float | None:
-    value = table.get(key)
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise ConfigError(f"[identification].{key} = {value!r}: expected a number of seconds > 0")
-    return float(value)
-
-
 def run_identification(
     scenario: Scenario, out: Path, log_dir: Path = Path("logs"), progress=None, say=print
 ) -> IdentifyReport:
@@ -140,8 +125,12 @@ def run_identification(
         harmonics=int(table.get("harmonics", 5)),
         base_frequency_hz=float(table.get("base_frequency_hz", 0.1)),
         periods=int(table.get("periods", 2)),
-        max_evaluations=_positive_int(table, "max_evaluations", DEFAULT_MAX_EVALUATIONS),
-        time_budget_s=_optional_positive(table, "time_budget_s"),
+        max_evaluations=_integer(table, "max_evaluations", 1, 10**9, DEFAULT_MAX_EVALUATIONS, WHERE),
+        time_budget_s=(
+            None
+            if table.get("time_budget_s") is None
+            else float(_number(table, "time_budget_s", 1e-3, 86_400.0, None, WHERE))
+        ),
     )
 
     def optimise(seed_value: int, label: str) -> FourierExcitation:

@@ -57,7 +57,10 @@ def test_identify_writes_a_model_that_validates_and_the_controllers_load(tmp_pat
 
 @pytest.mark.parametrize(
     "line, bound",
-    [("max_evaluations = 0", "an integer >= 1"), ("time_budget_s = -5", "a number of seconds > 0")],
+    [
+        ("max_evaluations = 0", "an integer in [1, 1000000000]"),
+        ("time_budget_s = -5", "a number in [0.001, 86400]"),
+    ],
 )
 def test_identify_refuses_a_bad_budget_naming_the_key_the_value_and_the_bound(tmp_path, line, bound):
     config = tmp_path / "bad.toml"
@@ -71,5 +74,5 @@ def test_identify_refuses_a_bad_budget_naming_the_key_the_value_and_the_bound(tm
     )
     key, value = (part.strip() for part in line.split("="))
     assert out.returncode == 2, out.stderr[-2000:]
-    assert f"[identification].{key} = {value}" in out.stderr and bound in out.stderr, out.stderr
+    assert f"identification.{key} = {value}" in out.stderr and bound in out.stderr, out.stderr
     assert not (tmp_path / "m.json").exists()

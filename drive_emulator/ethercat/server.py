@@ -212,9 +212,6 @@ class EthercatServer:
                 self.chain.stats["send_errors"] += 1
         return self._delayed[0][0] - now if self._delayed else 1.0
 
-    def _wait(self, timeout_s: float) -> bool:
-        return self._frames.wait(timeout_s)
-
     def _expect_next_frame(self) -> None:
         """A cyclic frame just came: the next is due one period after it (the master's cycle is
         the plant's period)."""
@@ -230,7 +227,7 @@ class EthercatServer:
         while not self.stop_requested and not (stop_event is not None and stop_event.is_set()):
             due_s = self._send_delayed() if self._delayed else 1.0
             if self.clock == "lockstep":
-                if self._wait(min(LOCKSTEP_POLL_S, due_s)):
+                if self._frames.wait(min(LOCKSTEP_POLL_S, due_s)):
                     self._serve_pending()
                 chain.poll()
                 continue
@@ -242,7 +239,7 @@ class EthercatServer:
                 continue
             remaining_ns = deadline_ns - now_ns
             if remaining_ns > 0:
-                if self._wait(min(remaining_ns / 1e9, due_s, sync0_in_s)):
+                if self._frames.wait(min(remaining_ns / 1e9, due_s, sync0_in_s)):
                     self._serve_pending(limit=8)
                     fresh = chain.take_fresh_outputs()
                     if fresh:
