@@ -3,8 +3,9 @@ server (drive_emulator/zmq_server.py, whose request handling it shares), through
 transport/shm_link.py for a controller on this machine.
 
 Lockstep: each request with process data advances the plant one period and is answered with the
-inputs sampled after it (the slot's sequence number makes every request fresh: there are no
-retransmissions to recognise). Real time: the plant steps on the server's deadline clock; process
+inputs sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step
+running once the reply is published, while the controller computes (the slot's sequence number
+makes every request fresh: there are no retransmissions to recognise). Real time: the plant steps on the server's deadline clock; process
 data latch the outputs and are answered at once with the latest inputs. The watchdogs are the
 ZeroMQ server's (lockstep_watchdog_timeout_s, watchdog_timeout_s).
 
@@ -114,8 +115,9 @@ class ShmServer(EmulatorService):
         clock: str = "lockstep",
         spin_us: float = DEFAULT_SPIN_US,
         faults: FaultSchedule | None = None,
+        lockstep_answer: str = "after_step",
     ):
-        super().__init__(emulator, clock, faults)
+        super().__init__(emulator, clock, faults, lockstep_answer)
         if not spin_us >= 0:
             raise ValueError(f"spin_us must be >= 0, got {spin_us}")
         self.endpoint = endpoint
@@ -251,6 +253,7 @@ class ShmServer(EmulatorService):
             # one came while this one was served (an injected stall): the latest outputs now, as
             # the ZeroMQ server drains its queue (a stop requested meanwhile would forget them)
             self.serve_one(time.monotonic())
+        self.step_after_reply()
         return True
 
     # -- loop ----------------------------------------------------------------------------------------

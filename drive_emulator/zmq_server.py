@@ -1,7 +1,8 @@
 """The emulator's ZeroMQ server: a ROUTER socket answering process data and parameter requests.
 
 Lockstep: each fresh "pdo" message advances the plant one period and is answered with the inputs
-sampled after it. A repeated cycle number is a retransmission and gets the same answer again
+sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step running
+once the reply is sent (step_after_reply), beside the master's compute. A repeated cycle number is a retransmission and gets the same answer again
 without stepping (idempotent); an older one is refused as stale, and one more than MAX_CYCLE_JUMP
 ahead as absurd (refused, not adopted: the next valid cycle is served as if it had not come).
 Real time: the plant steps on the server's own deadline clock (absolute deadlines, missed ticks
@@ -88,11 +89,25 @@ class EmulatorService:
     """What every server of the emulator answers (hello, process data, SDO, payload, stats) and its
     watchdog, independent of the transport: ZmqServer here, ShmServer (drive_emulator/shm_server.py)."""
 
-    def __init__(self, emulator: DriveEmulator, clock: str = "lockstep", faults: FaultSchedule | None = None):
+    def __init__(
+        self,
+        emulator: DriveEmulator,
+        clock: str = "lockstep",
+        faults: FaultSchedule | None = None,
+        lockstep_answer: str = "after_step",
+    ):
         if clock not in CLOCKS:
             raise ValueError(f"clock = {clock!r}; expected one of {CLOCKS}")
+        if lockstep_answer not in messages.LOCKSTEP_ANSWERS:
+            raise ValueError(
+                f"lockstep_answer = {lockstep_answer!r}; expected one of {messages.LOCKSTEP_ANSWERS}"
+            )
         self.emulator = emulator
         self.clock = clock
+        # Lockstep, before_step: a reply carries the inputs sampled before its outputs act, and the
+        # plant steps once the reply is on its way (step_after_reply), beside the master's compute.
+        self.lockstep_answer = lockstep_answer
+        self.step_pending = False
         self.n = emulator.n_drives
         self.faults = faults if faults else None
         self.last_cycle = -1
@@ -132,6 +147,7 @@ class EmulatorService:
                         "drive_names": self.emulator.drive_names,
                         "period_s": self.emulator.period_s,
                         "clock": self.clock,
+                        "lockstep_answer": self.lockstep_answer,
                         "identity": self.emulator.identity,
                     }
                 )
@@ -220,6 +236,7 @@ class EmulatorService:
         """The outputs of the master's cycle ``cycle`` (its session's numbering) through the fault
         schedule to the drives: → (the inputs to answer with, the op_loss faults active), or None
         when an injected fault lost the frame. Every server's process data come through here."""
+        self.step_after_reply()  # a server that has not yet stepped for the last outputs does now
         if self.first_cycle is None:
             self.first_cycle, self.first_plant_cycle = cycle, self.emulator.cycle
             if self.faults is not None:
@@ -249,8 +266,17 @@ class EmulatorService:
         emulator = self.emulator
         emulator.set_outputs(rx)
         if self.clock == "lockstep":
-            emulator.step()
+            if self.lockstep_answer == "before_step":
+                self.step_pending = True
+            else:
+                emulator.step()
         return emulator.tx, lost_op  # the emulator's own inputs: answer with them before its next step
+
+    def step_after_reply(self) -> None:
+        """The lockstep step the last outputs still owe (before_step: called once the reply is out)."""
+        if self.step_pending:
+            self.step_pending = False
+            self.emulator.step()
 
     def short_working_counter(self, lost_op: list) -> tuple[int, list[list[int]]]:
         """An LRW's working counter with these slaves out of OP (+3 per slave in OP; a SAFE-OP slave
@@ -330,8 +356,9 @@ class ZmqServer(EmulatorService):
         context: zmq.Context | None = None,
         faults: FaultSchedule | None = None,
         allow_remote: bool = False,
+        lockstep_answer: str = "after_step",
     ):
-        super().__init__(emulator, clock, faults)
+        super().__init__(emulator, clock, faults, lockstep_answer)
         check_endpoint(endpoint, allow_remote)
         self.endpoint = endpoint
         self.context = context or zmq.Context.instance()
@@ -363,8 +390,9 @@ class ZmqServer(EmulatorService):
             if self._reply_delay_s:
                 due_ns = time.monotonic_ns() + int(self._reply_delay_s * 1e9)
                 self._delayed.append((due_ns, frames[:-1] + [reply]))
-                continue
-            self.socket.send_multipart(frames[:-1] + [reply])
+            else:
+                self.socket.send_multipart(frames[:-1] + [reply])
+            self.step_after_reply()
 
     def _send_delayed(self, now_ns: int) -> int:
         """Send the held replies that are due; → ns until the next one (or a large number)."""

@@ -12,8 +12,10 @@
 (a') ``realtime_live`` — (a) again for the same N seconds with the live feed serving its log and a
     WebSocket client subscribed to every channel (each its own process, as `hil run --live` with
     Foxglove attached), and its lateness/cycle-time p99 over (a)'s; ``--no-live`` skips it.
-(c) ``lockstep_x_realtime`` also over shared memory (``shm``); ``lockstep_wall_cycle_us`` is the
-    wall time per cycle of each (period ÷ x_realtime, everything the loop does).
+(c) ``lockstep_x_realtime`` also over shared memory (``shm``; ``shm_no_spin`` with spin_us 0;
+    ``shm_before_step`` with [transport].lockstep_answer = "before_step", the plant stepping beside
+    the controller's compute); ``lockstep_wall_cycle_us`` is the wall time per cycle of each
+    (period ÷ x_realtime, everything the loop does).
 (d) ``parts_us`` — the pieces: each law's step, the plant step, the whole emulator step (its
     ``exchange``, timed in alternating blocks with its PyBullet floor; ``emulator_step_in_loop`` is
     the same step inside the in-process lockstep loop, with the caches the controller left), the
@@ -87,8 +89,9 @@ class InProcessLink:
     pipelined = False  # one call steps the plant and answers
     answer_timeout_s = 0.0  # answers within the call
 
-    def __init__(self, emulator) -> None:
+    def __init__(self, emulator, lockstep_answer: str = "after_step") -> None:
         self.emulator = emulator
+        self.lockstep_answer = lockstep_answer
         self.n_drives = emulator.n_drives
         self.drive_names = list(emulator.drive_names)
         self.is_open = False
@@ -109,7 +112,12 @@ class InProcessLink:
         self.emulator.object_dictionary(drive).write(index, subindex, value)
 
     def exchange(self, rx: np.ndarray) -> np.ndarray:
-        return self.emulator.exchange(rx)
+        if self.lockstep_answer == "after_step":
+            return self.emulator.exchange(rx)
+        tx = pdo.copy_image(self.emulator.tx)  # the inputs before the outputs act, as the servers answer
+        self.emulator.set_outputs(rx)
+        self.emulator.step()
+        return tx
 
 
 class InProcessSession(CyclicBringUp):
@@ -128,7 +136,10 @@ class InProcessSession(CyclicBringUp):
         )
         home = np.array(scenario.section("trajectory")["home_q_rad"], dtype=float)
         self.emulator = DriveEmulator(config, initial_q=home)
-        self.link = InProcessLink(self.emulator)
+        self.lockstep_answer = (
+            "before_step" if scenario.cycle.answers_before_step("lockstep") else "after_step"
+        )
+        self.link = InProcessLink(self.emulator, self.lockstep_answer)
         self.started = False
 
     def __enter__(self) -> InProcessSession:
@@ -707,12 +718,16 @@ def emulator_and_pybullet_floor(scenario: Scenario, blocks: int = 30, block: int
         bare.close()
 
 
-def _with_spin(scenario: Scenario, spin_us: float) -> Scenario:
-    """The scenario with [transport].spin_us replaced (shared memory: 0 = futex only, no spin)."""
+def _with_transport(scenario: Scenario, **keys) -> Scenario:
+    """The scenario with these [transport] keys replaced (spin_us: shared memory, 0 = futex only, no
+    spin; lockstep_answer)."""
     import copy
 
+    from hil.config import apply_overrides
+
     changed = copy.deepcopy(scenario)
-    changed.raw.setdefault("transport", {})["spin_us"] = spin_us
+    changed.raw.setdefault("transport", {}).update(keys)
+    apply_overrides(changed, [])  # the options read at load (CycleOptions) read again
     return changed
 
 
@@ -766,8 +781,15 @@ def _run_bench(
     zmq_run = lockstep_speed(scenario, "zmq", lockstep_seconds, reference=reference)
     say(f"lockstep over shared memory ({lockstep_seconds:g} simulated s), spinning and not ...")
     shm_run = lockstep_speed(scenario, "shm", lockstep_seconds, reference=reference)
-    shm_sleep_run = lockstep_speed(_with_spin(scenario, 0.0), "shm", lockstep_seconds, reference=reference)
+    shm_sleep_run = lockstep_speed(
+        _with_transport(scenario, spin_us=0.0), "shm", lockstep_seconds, reference=reference
+    )
     shm_sleep_run.pop("states")
+    say(f"lockstep over shared memory answered before the step ({lockstep_seconds:g} simulated s) ...")
+    shm_before_run = lockstep_speed(
+        _with_transport(scenario, lockstep_answer="before_step"), "shm", lockstep_seconds, reference=reference
+    )
+    shm_before_run.pop("states")
     say("controller steps, round trips, floors ...")
     states = inproc.pop("states")
     steps, pinocchio_floor = controller_steps_and_floor(scenario, states)
@@ -810,8 +832,10 @@ def _run_bench(
         "shm_exchange": shm_rtt,
         "shm_lockstep_exchange": shm_run["write_us"],
         "shm_lockstep_exchange_no_spin": shm_sleep_run["write_us"],
+        "shm_lockstep_exchange_before_step": shm_before_run["write_us"],
         "loop_compute_shm": shm_run["compute_us"],
         "loop_cycle_shm": shm_run["cycle_us"],
+        "loop_cycle_shm_before_step": shm_before_run["cycle_us"],
     }
     compute_floor = floors["pinocchio_crba_rnea"]["p50"] + floors["pybullet_step_read"]["p50"]
     floor_sums = {
@@ -827,6 +851,7 @@ def _run_bench(
             ("zmq", zmq_run),
             ("shm", shm_run),
             ("shm_no_spin", shm_sleep_run),
+            ("shm_before_step", shm_before_run),
         )
     }
     ppc = steps["ppc_stdo"]
@@ -847,6 +872,7 @@ def _run_bench(
         "lockstep_cycle_zmq": wall_cycle_us["zmq"] / floor_sums["zmq"],
         "lockstep_cycle_shm": wall_cycle_us["shm"] / floor_sums["shm"],
         "lockstep_cycle_shm_no_spin": wall_cycle_us["shm_no_spin"] / floor_sums["shm"],
+        "lockstep_cycle_shm_before_step": wall_cycle_us["shm_before_step"] / floor_sums["shm"],
     }
     return {
         "realtime": {
@@ -872,6 +898,7 @@ def _run_bench(
             "zmq": zmq_run["x_realtime"],
             "shm": shm_run["x_realtime"],
             "shm_no_spin": shm_sleep_run["x_realtime"],
+            "shm_before_step": shm_before_run["x_realtime"],
         },
         "lockstep_wall_cycle_us": wall_cycle_us,
         "controller_step_us": {k: steps["ppc_stdo"][k] for k in ("p50", "p99")},
@@ -973,7 +1000,8 @@ def format_bench(result: dict) -> str:
     ls = result["lockstep_x_realtime"]
     lines.append(
         f"lockstep: {ls['inprocess']:.1f}x real time in-process, {ls['zmq']:.1f}x over ZeroMQ, "
-        f"{ls['shm']:.1f}x over shared memory ({ls['shm_no_spin']:.1f}x without spinning)"
+        f"{ls['shm']:.1f}x over shared memory ({ls['shm_no_spin']:.1f}x without spinning, "
+        f"{ls['shm_before_step']:.1f}x answered before the step)"
     )
     lines.append("parts:")
     parts = result["parts_us"]

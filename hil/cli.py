@@ -8,10 +8,11 @@ import logging
 import sys
 from pathlib import Path
 
-from hil.config import DEFAULT_CONFIG, load_scenario
+from hil.config import DEFAULT_CONFIG, ETHERCAT_ANSWERS_BEFORE_STEP, load_scenario
 from hilbase.errors import ConfigError, HilError
 from hilbase.files import read_toml
 from transport.errors import DriveFault, LinkError, SdoAbort
+from transport.messages import LOCKSTEP_ANSWERS
 
 
 def _emulator_config_path(config: str | None) -> tuple[Path, list[float] | None, list[str]]:
@@ -46,6 +47,8 @@ def cmd_emulate(args) -> int:
     if args.transport == "ethercat":
         import socket
 
+        if args.lockstep_answer == "after_step":
+            raise ConfigError(f"--lockstep-answer after_step: {ETHERCAT_ANSWERS_BEFORE_STEP}")
         if not args.ifname:
             raise ConfigError("--transport ethercat needs --ifname IF (see hil veth up)")
         try:
@@ -131,14 +134,24 @@ def cmd_emulate(args) -> int:
 
             endpoint = args.endpoint if args.endpoint.startswith("shm://") else DEFAULT_SHM_ENDPOINT
             server: ShmServer | ZmqServer = ShmServer(
-                emulator, endpoint, clock=args.clock, spin_us=args.spin_us, faults=schedule
+                emulator,
+                endpoint,
+                clock=args.clock,
+                spin_us=args.spin_us,
+                faults=schedule,
+                lockstep_answer=args.lockstep_answer or "after_step",
             )
             args.endpoint = endpoint
         else:
             from drive_emulator.zmq_server import ZmqServer
 
             server = ZmqServer(
-                emulator, args.endpoint, clock=args.clock, faults=schedule, allow_remote=args.allow_remote
+                emulator,
+                args.endpoint,
+                clock=args.clock,
+                faults=schedule,
+                allow_remote=args.allow_remote,
+                lockstep_answer=args.lockstep_answer or "after_step",
             )
     except BaseException:
         fault_log.close()
@@ -618,6 +631,15 @@ def build_parser() -> argparse.ArgumentParser:
         default="lockstep",
         help="lockstep: each exchange advances one period (deterministic); realtime: the "
         "plant steps on its own 1 kHz clock with a zero-order hold",
+    )
+    emulate.add_argument(
+        "--lockstep-answer",
+        choices=LOCKSTEP_ANSWERS,
+        help="lockstep over zmq/shm: reply with the inputs sampled after the period the outputs act "
+        "in (after_step, the default), or with those of the period before, the plant stepping "
+        "after the reply is sent, beside the controller's compute, as an ESC answers (before_step: "
+        "one cycle more of delay; EtherCAT always does this); the controller's scenario must say the "
+        "same ([transport].lockstep_answer)",
     )
     emulate.add_argument("--payload", type=float, metavar="KG", help="payload mass on the flange (hidden)")
     emulate.add_argument(

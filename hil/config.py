@@ -12,6 +12,7 @@ from pathlib import Path
 from hilbase.errors import ConfigError
 from hilbase.files import read_toml, resolve_file
 from hilbase.urdf import movable_joints
+from transport.messages import LOCKSTEP_ANSWERS
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.toml"
@@ -27,6 +28,10 @@ SECTIONS = {
     "identification",
 }
 CLOCKS = ("lockstep", "realtime")
+ETHERCAT_ANSWERS_BEFORE_STEP = (
+    "EtherCAT slaves answer before_step (their inputs are those of the sync event before the frame's "
+    "outputs act)"
+)
 
 
 def _number(table: dict, key: str, low: float, high: float, default, where: str = "cycle"):
@@ -87,11 +92,13 @@ class CycleOptions:
     answer_timeout_cycles: float = 20.0
     max_skipped_fraction: float = 0.2
     skip_window_s: float = 0.5
-    transport: str = "zmq"  # not a [cycle] key: the scenario's [transport].kind (observer pairing)
+    # not [cycle] keys: the scenario's [transport].kind and .lockstep_answer (observer pairing)
+    transport: str = "zmq"
+    lockstep_answer: str | None = None
 
     @classmethod
-    def from_table(cls, table: dict, transport: str = "zmq") -> CycleOptions:
-        known = set(cls.__dataclass_fields__) - {"timer_slack_ns", "transport"}
+    def from_table(cls, table: dict, transport: str = "zmq", lockstep_answer=None) -> CycleOptions:
+        known = set(cls.__dataclass_fields__) - {"timer_slack_ns", "transport", "lockstep_answer"}
         unknown = set(table) - known
         if unknown:
             raise ConfigError(f"[cycle]: unknown keys {sorted(unknown)}; known: {sorted(known)}")
@@ -105,6 +112,12 @@ class CycleOptions:
             or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)
         ):
             raise ConfigError(f"cycle.cpus = {cpus!r} must be a non-empty list of CPU numbers")
+        if lockstep_answer is not None and lockstep_answer not in LOCKSTEP_ANSWERS:
+            raise ConfigError(
+                f"transport.lockstep_answer = {lockstep_answer!r}; expected one of {LOCKSTEP_ANSWERS}"
+            )
+        if transport == "ethercat" and lockstep_answer == "after_step":
+            raise ConfigError(f"transport.lockstep_answer = 'after_step': {ETHERCAT_ANSWERS_BEFORE_STEP}")
         emulator_priority = table.get("emulator_rt_priority")
         if emulator_priority is not None:
             emulator_priority = _integer(table, "emulator_rt_priority", 1, 99, None)
@@ -125,6 +138,7 @@ class CycleOptions:
             max_skipped_fraction=float(_number(table, "max_skipped_fraction", 0.0, 1.0, 0.2)),
             skip_window_s=float(_number(table, "skip_window_s", 0.01, 60.0, 0.5)),
             transport=transport,
+            lockstep_answer=lockstep_answer,
         )
 
     @property
@@ -139,15 +153,28 @@ class CycleOptions:
         so its results do not depend on the clock code)."""
         return (clock or self.clock) == "realtime" and self.pipelined
 
+    def answers_before_step(self, clock: str | None = None, transport: str | None = None) -> bool:
+        """Whether a lockstep exchange is answered with the inputs of the period before its outputs
+        act, the plant stepping after the reply is on its way, as an ESC answers (its SyncManager
+        buffers hold the inputs of the last sync event): always over EtherCAT
+        (drive_emulator/ethercat/chain.py), over ZeroMQ and shared memory when
+        [transport].lockstep_answer = "before_step". The default there, "after_step", answers with
+        the inputs sampled after that period. Real time answers at once with the latest inputs
+        (`pipelined` decides the delay). `transport` defaults to the scenario's [transport].kind."""
+        if (clock or self.clock) != "lockstep":
+            return False
+        if (transport or self.transport) == "ethercat":
+            if self.lockstep_answer == "after_step":
+                raise ConfigError(f"transport.lockstep_answer = 'after_step': {ETHERCAT_ANSWERS_BEFORE_STEP}")
+            return True
+        return self.lockstep_answer == "before_step"
+
     def observer_delay_cycles(self, clock: str | None = None, transport: str | None = None) -> int:
         """Cycles between a torque and its measured effect as the loop runs: the bus's
-        command_delay_cycles, plus one when the cycle is pipelined (it reads the previous frame) or,
-        in lockstep, when the transport is EtherCAT (an ESC answers a frame with the inputs of the
-        period before its outputs act; drive_emulator/ethercat/chain.py). `transport` defaults to
-        the scenario's [transport].kind."""
-        clock = clock or self.clock
-        answers_first = clock == "lockstep" and (transport or self.transport) == "ethercat"
-        return self.command_delay_cycles + (1 if self.runs_pipelined(clock) or answers_first else 0)
+        command_delay_cycles, plus one when the cycle is pipelined (it reads the previous frame) or
+        when a lockstep exchange is answered before the step (answers_before_step)."""
+        later = self.runs_pipelined(clock) or self.answers_before_step(clock, transport)
+        return self.command_delay_cycles + (1 if later else 0)
 
 
 @dataclass(frozen=True)
@@ -285,7 +312,7 @@ def load_scenario(path: str | Path | None = None, _variants: tuple[Path, ...] = 
     if not isinstance(joints, list) or not all(isinstance(j, str) for j in joints):
         raise ConfigError(f"{path}: robot.joints = {joints!r} must be a list of joint names")
     try:
-        cycle = CycleOptions.from_table(raw.get("cycle", {}), _transport_kind(raw))
+        cycle = _cycle_options(raw)
         faults = FaultOptions.from_table(raw.get("faults", {}))
     except ConfigError as error:
         raise ConfigError(f"{path}: {error}") from None
@@ -302,9 +329,11 @@ def load_scenario(path: str | Path | None = None, _variants: tuple[Path, ...] = 
     return scenario
 
 
-def _transport_kind(raw: dict) -> str:
+def _cycle_options(raw: dict) -> CycleOptions:
+    """[cycle], with what of [transport] the loop's timing depends on (its kind, lockstep_answer)."""
     table = raw.get("transport", {})
-    return transport_kind(table if isinstance(table, dict) else {})
+    table = table if isinstance(table, dict) else {}
+    return CycleOptions.from_table(raw.get("cycle", {}), transport_kind(table), table.get("lockstep_answer"))
 
 
 def transport_kind(table: dict, named: str | None = None, endpoint: str | None = None) -> str:
@@ -361,7 +390,7 @@ def apply_overrides(scenario: Scenario, assignments: list[str]) -> None:
             else:
                 table = table[part]
     try:  # the tables read once at load
-        scenario.cycle = CycleOptions.from_table(scenario.raw.get("cycle", {}), _transport_kind(scenario.raw))
+        scenario.cycle = _cycle_options(scenario.raw)
         scenario.faults = FaultOptions.from_table(scenario.raw.get("faults", {}))
     except ConfigError as error:
         raise ConfigError(f"--set: {error}") from None

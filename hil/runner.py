@@ -86,6 +86,7 @@ class EmulatorProcess:
         transport: str = "zmq",
         spin_us: float | None = None,
         fault_log: Path | None = None,
+        lockstep_answer: str = "after_step",
     ):
         private = f"hil-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         if transport == "shm":
@@ -104,6 +105,8 @@ class EmulatorProcess:
             self.endpoint,
             "--clock",
             clock,
+            "--lockstep-answer",
+            lockstep_answer,
             "--payload",
             repr(float(payload_kg)),
             "--initial-q",
@@ -363,6 +366,7 @@ class CyclicBringUp:
     started: bool
     first_loop_link_cycle: int | None
     initial_q_rad: np.ndarray | None = None  # where the reference begins ([trajectory].home_q_rad)
+    lockstep_answer: str = "after_step"  # what the observer's pairing assumes (CycleOptions)
 
     def start(self, hold_torque_nm=None) -> None:
         """Open the link, CST and scaling over SDO, the first exchange; then, with hold_torque_nm(q)
@@ -372,6 +376,14 @@ class CyclicBringUp:
         if self.link.n_drives != self.n:
             raise LinkError(
                 f"the emulator has {self.link.n_drives} drives, the scenario's arm {self.n} joints"
+            )
+        answers = getattr(self.link, "lockstep_answer", None)  # an emulator's hello says; a bus: None
+        if self.clock == "lockstep" and answers is not None and answers != self.lockstep_answer:
+            raise ConfigError(
+                f"the emulator answers lockstep exchanges {answers}, the scenario's "
+                f"[transport].lockstep_answer is {self.lockstep_answer!r} (the observer would pair each "
+                f"measurement with the wrong torque): start it with --lockstep-answer "
+                f"{self.lockstep_answer} or set the key to {answers!r}"
             )
         self.scaling, self.rx, self.tx = start_cyclic(self.link, self.n)
         if self.initial_q_rad is not None:
@@ -473,6 +485,8 @@ class DriveSession(CyclicBringUp):
         self.first_loop_link_cycle: int | None = None
         table = scenario.section("transport")
         self.transport = transport_kind(table, transport, endpoint)
+        before = scenario.cycle.answers_before_step(self.clock, self.transport)
+        self.lockstep_answer = "before_step" if before else "after_step"
         self.emulator: EmulatorProcess | None = None
         self.link: Any
         inject = faults if faults is not None else scenario.faults.inject
@@ -502,6 +516,7 @@ class DriveSession(CyclicBringUp):
                     transport=self.transport,
                     spin_us=spin_us,
                     fault_log=fault_log,
+                    lockstep_answer=self.lockstep_answer,
                 )
                 endpoint = self.emulator.endpoint
             else:

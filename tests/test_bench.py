@@ -73,10 +73,11 @@ def test_hil_bench_json_has_the_documented_keys():
         assert set(r["cyclictest"]) == STAT_KEYS and all(_number(v) for v in r["cyclictest"].values())
     else:
         assert "cyclictest" in r["cyclictest_note"]
-    assert set(r["lockstep_x_realtime"]) == {"inprocess", "zmq", "shm", "shm_no_spin"}
+    assert set(r["lockstep_x_realtime"]) == {"inprocess", "zmq", "shm", "shm_no_spin", "shm_before_step"}
     assert set(r["floors_us"]) == {"pinocchio_crba_rnea", "pybullet_step_read", "zmq_echo", "shm_echo"}
     assert all(_number(st["p50"]) and st["p50"] > 0 for st in r["floors_us"].values())
-    for key in ("controller_step_ppc_stdo", "emulator_step", "shm_exchange", "lockstep_cycle_shm"):
+    ratio_keys = ("controller_step_ppc_stdo", "emulator_step", "shm_exchange", "lockstep_cycle_shm")
+    for key in (*ratio_keys, "lockstep_cycle_shm_before_step"):
         assert _number(r["ratios"][key]) and r["ratios"][key] > 0, key
     assert all(_number(v) and v > 0 for v in r["lockstep_x_realtime"].values())
     assert set(r["controller_step_us"]) == {"p50", "p99"} and all(
@@ -94,6 +95,7 @@ def test_hil_bench_json_has_the_documented_keys():
         "zmq_lockstep_exchange",
         "shm_exchange",
         "shm_lockstep_exchange",
+        "shm_lockstep_exchange_before_step",
         "loop_read",
         "loop_compute",
         "loop_log",

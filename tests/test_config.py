@@ -58,3 +58,39 @@ def test_fault_policy_errors_name_the_key_and_the_value(tmp_path, faults, named)
     path.write_text(f'base = "{DEFAULT_CONFIG}"\n[faults]\n{faults}\n')
     with pytest.raises(ConfigError, match=named):
         load_scenario(path)
+
+
+def _with_transport(tmp_path, lines: str):
+    path = tmp_path / "answer.toml"
+    path.write_text(f'base = "{DEFAULT_CONFIG}"\n[transport]\n{lines}\n')
+    return load_scenario(path).cycle
+
+
+def test_lockstep_answer_before_step_pairs_the_observer_one_cycle_later(tmp_path):
+    """[transport].lockstep_answer: before_step answers with the inputs of the period before the
+    outputs act, one cycle more (as EtherCAT, as a pipelined real-time cycle); real time unchanged."""
+    default = load_scenario().cycle
+    assert not default.answers_before_step() and default.observer_delay_cycles("lockstep") == 2
+    before = _with_transport(tmp_path, 'lockstep_answer = "before_step"')
+    assert before.answers_before_step() and before.observer_delay_cycles("lockstep") == 3
+    assert not before.answers_before_step("realtime") and before.observer_delay_cycles("realtime") == 3
+    after = _with_transport(tmp_path, 'lockstep_answer = "after_step"')
+    assert after.observer_delay_cycles("lockstep") == 2
+    with pytest.raises(ConfigError, match="transport.lockstep_answer = 'after_step': EtherCAT slaves answer"):
+        after.observer_delay_cycles("lockstep", transport="ethercat")
+
+
+@pytest.mark.parametrize(
+    "lines, named",
+    [
+        (
+            'lockstep_answer = "before"',
+            r"transport.lockstep_answer = 'before'; expected one of \('after_step'",
+        ),
+        ("lockstep_answer = 1", "transport.lockstep_answer = 1; expected one of"),
+        ('kind = "ethercat"\nlockstep_answer = "after_step"', "EtherCAT slaves answer before_step"),
+    ],
+)
+def test_a_bad_lockstep_answer_is_named(tmp_path, lines, named):
+    with pytest.raises(ConfigError, match=named):
+        _with_transport(tmp_path, lines)

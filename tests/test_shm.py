@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.config import load_scenario
+from hil.config import apply_overrides, load_scenario
 from hil.cyclelog import read_cycle_log
 from hil.runner import run_experiment
+from hilbase.errors import ConfigError
 from transport import cia402, pdo
 from transport.errors import ABORT_OBJECT_MISSING, LinkError, LinkLost, SdoAbort
 from transport.shm_link import ShmLink, segment_path
@@ -37,8 +38,11 @@ def short_scenario():
     return scenario
 
 
-def start_emulator(transport: str, endpoint: str, spin_us: float = 50.0) -> subprocess.Popen:
+def start_emulator(
+    transport: str, endpoint: str, spin_us: float = 50.0, lockstep_answer: str = "after_step"
+) -> subprocess.Popen:
     command = [sys.executable, "-m", "hil.cli", "emulate", "--transport", transport, "--endpoint", endpoint]
+    command += ["--lockstep-answer", lockstep_answer]
     if transport == "shm":
         command += ["--spin-us", str(spin_us)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
@@ -64,9 +68,9 @@ def shm_emulator():
     """Factory: a `hil emulate --transport shm` process on a private segment → (process, endpoint)."""
     started = []
 
-    def start(spin_us: float = 50.0):
+    def start(spin_us: float = 50.0, lockstep_answer: str = "after_step"):
         endpoint = f"shm://hil-test-{uuid.uuid4().hex[:8]}"
-        process = start_emulator("shm", endpoint, spin_us)
+        process = start_emulator("shm", endpoint, spin_us, lockstep_answer)
         started.append((process, endpoint))
         return process, endpoint
 
@@ -118,6 +122,47 @@ def test_shm_and_zmq_answer_alike(shm_emulator, tmp_path):
         zmq_link.close()
     finally:
         stop(zmq_process)
+
+
+def test_before_step_answers_with_the_inputs_of_the_exchange_before(shm_emulator, tmp_path):
+    """lockstep_answer before_step: each reply carries the inputs the after_step emulator gave one
+    exchange earlier (those sampled before the outputs act), the same over both servers; the plant
+    steps after the reply, so it has stepped once per exchange by the next request."""
+    _, endpoint = shm_emulator(lockstep_answer="before_step")
+    zmq_before = start_emulator("zmq", f"ipc://{tmp_path}/before.sock", lockstep_answer="before_step")
+    zmq_after = start_emulator("zmq", f"ipc://{tmp_path}/after.sock")
+    links = [
+        ShmLink(endpoint),
+        ZmqLink(f"ipc://{tmp_path}/before.sock"),
+        ZmqLink(f"ipc://{tmp_path}/after.sock"),
+    ]
+    try:
+        for link in links:
+            link.open()
+        assert [link.lockstep_answer for link in links] == ["before_step", "before_step", "after_step"]
+        shm, before, after = (enable_and_drive(link, 300) for link in links)
+        assert shm == before  # deterministic, whichever server
+        assert shm[1:] == after[:-1] and shm[0] != after[0]  # one exchange later
+        moving = [np.frombuffer(a, pdo.TXPDO)["position"] for a in after[-50:]]
+        assert not all(np.array_equal(moving[0], m) for m in moving)  # the torque pattern moves the arm
+        for link in links:
+            assert link.emulator_request({"type": "stats"})["plant_cycle"] == 300
+    finally:
+        for link in links:
+            link.close()
+        stop(zmq_before)
+        stop(zmq_after)
+
+
+def test_an_emulator_answering_otherwise_than_the_scenario_says_is_refused(shm_emulator, tmp_path):
+    _, endpoint = shm_emulator(lockstep_answer="after_step")
+    scenario = short_scenario()
+    scenario.raw["transport"]["lockstep_answer"] = "before_step"
+    apply_overrides(scenario, [])
+    with pytest.raises(
+        ConfigError, match="answers lockstep exchanges after_step.*'before_step'.*--lockstep-answer"
+    ):
+        run_experiment(scenario, "ppc_stdo", 0.25, log_path=tmp_path / "x.cyclelog", endpoint=endpoint)
 
 
 def test_second_controller_is_refused_until_the_first_closes(shm_emulator):
@@ -208,7 +253,7 @@ import numpy as np
 from drive_emulator.config import load_emulator_config
 from drive_emulator.emulator import DriveEmulator
 from drive_emulator.shm_server import ShmServer
-from hil.config import load_scenario
+from hil.config import apply_overrides, load_scenario
 
 scenario = load_scenario()
 emulator = DriveEmulator(load_emulator_config(scenario.emulator_path))
@@ -286,11 +331,15 @@ def test_no_segment_is_a_clear_error():
         ShmLink("ipc:///tmp/x")
 
 
-def test_cycle_logs_identical_over_zmq_and_shm(tmp_path):
+@pytest.mark.parametrize("answer", ["after_step", "before_step"])
+def test_cycle_logs_identical_over_zmq_and_shm(tmp_path, answer):
     logs = {}
     for transport in ("zmq", "shm"):
         path = tmp_path / f"{transport}.cyclelog"
-        run_experiment(short_scenario(), "ppc_stdo", 3.2, log_path=path, transport=transport)
+        scenario = short_scenario()
+        scenario.raw["transport"]["lockstep_answer"] = answer
+        apply_overrides(scenario, [])
+        run_experiment(scenario, "ppc_stdo", 3.2, log_path=path, transport=transport)
         logs[transport] = read_cycle_log(path)
     a, b = logs["zmq"], logs["shm"]
     assert len(a.records) == len(b.records) > 4000
@@ -308,4 +357,27 @@ def test_a_negative_spin_is_refused_naming_the_option():
         timeout=60,
     )
     assert out.returncode == 2 and "argument --spin-us: must be >= 0 µs, got -1" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_ethercat_slaves_cannot_answer_after_the_step():
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil.cli",
+            "emulate",
+            "--transport",
+            "ethercat",
+            "--lockstep-answer",
+            "after_step",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert (
+        out.returncode == 2
+        and "--lockstep-answer after_step: EtherCAT slaves answer before_step" in out.stderr
+    )
     assert "Traceback" not in out.stderr

@@ -6,7 +6,7 @@ takes no extension types: msgpack only, nothing that could unpickle.
 
 client → server                                   server → client
 {"type": "hello"}                                 {"type": "hello", "protocol", "n_drives", "drive_names",
-                                                   "period_s", "clock", "identity"}
+                                                   "period_s", "clock", "lockstep_answer", "identity"}
 {"type": "pdo", "cycle": k, "rx": bytes}          {"type": "pdo", "cycle": k, "tx": bytes, "plant_cycle",
                                                    "wkc", ["al"]}
 {"type": "sdo_read", "seq", "drive", "index", "sub"}   {"type": "sdo_read", "seq", "ok": true, "value"}
@@ -22,6 +22,9 @@ for each such slave (AL status 0x14: SAFE-OP + error). A "hello" begins a new se
 resets its cycle bookkeeping (cycle numbers may start again from 1), the drives keep their state.
 A "pdo" cycle must not be older than the last one (stale) nor more than 60 000 ahead of it (refused,
 not adopted). A request may go unanswered: the client's timeout is its lost-frame detection.
+"lockstep_answer" says which inputs a lockstep "pdo" reply carries: "after_step", those sampled after
+the period its outputs act in; "before_step", those of the period before (the plant steps after the
+reply is sent, as an ESC answers; one cycle more between a torque and the inputs that show it).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import msgpack
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 65536  # a PDO image for 100 drives is 1.5 kB; anything near this is wrong
 CLIENT_TYPES = ("hello", "pdo", "sdo_read", "sdo_write", "set_payload", "stats")
+LOCKSTEP_ANSWERS = ("after_step", "before_step")
 
 
 class MessageError(ValueError):

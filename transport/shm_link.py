@@ -315,6 +315,8 @@ class ShmLink:
                 )
             self.n_drives = int(self.info["n_drives"])
             self.drive_names = list(self.info["drive_names"])
+            # lockstep: does a reply carry the inputs after the step its outputs make, or before (as an ESC)
+            self.lockstep_answer = str(self.info.get("lockstep_answer", "after_step"))
             base = segment.mapping
             self._rx_slot = np.frombuffer(base, pdo.RXPDO, self.n_drives, REQ_OFFSET)
             self._tx_slot = np.frombuffer(base, pdo.TXPDO, self.n_drives, REP_OFFSET)

@@ -79,6 +79,8 @@ class ZmqLink:
             )
         self.n_drives = int(self.info["n_drives"])
         self.drive_names = list(self.info["drive_names"])
+        # lockstep: does a reply carry the inputs after the step its outputs make, or before (as an ESC)
+        self.lockstep_answer = str(self.info.get("lockstep_answer", "after_step"))
         self.cycle = 0
         self.al_state = np.zeros(self.n_drives, dtype=np.uint8)  # not known before process data
         self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
