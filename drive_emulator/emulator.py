@@ -137,6 +137,10 @@ class DriveEmulator:
         self._stop_cycles = np.zeros(n, dtype=np.int64)
         self._stop_limit = int(round(QUICK_STOP_TIMEOUT_S / config.period_s))
         self._last_command_bytes = b""
+        self._delay_cycles = delay
+        self._ahead: tuple | None = None  # a step made ahead of its outputs (step_ahead) and its undo
+        self.steps_ahead_kept = 0
+        self.steps_ahead_undone = 0
         self._prepare_cycle_buffers()
         self._encoder_offset_counts = f[kernels.ENCODER_OFFSET]  # injected glitch (faults.py), else 0
         self._rated_max_torque_permille = [d.max_torque_permille for d in self.drives]
@@ -178,6 +182,7 @@ class DriveEmulator:
 
     # -- object dictionary -----------------------------------------------------------------------
     def object_dictionary(self, drive: int) -> ObjectDictionary:
+        self.undo_step_ahead()
         return self.drives[drive].od
 
     def _add_process_objects(self) -> None:
@@ -239,6 +244,70 @@ class DriveEmulator:
         return pdo.copy_image(self.tx)
 
     def step(self) -> None:
+        self._advance()
+        self._sample(overspeed_check=True)
+
+    # -- a lockstep step made ahead of its outputs ---------------------------------------------------
+    # A torque acts `delay` cycles after it is received, so with a delay of one or more, the next
+    # period's physics does not depend on the next outputs' torque, only on their controlword and
+    # mode. A lockstep server can make the next step while the master computes (step_ahead), and
+    # keep it when the outputs come with the same controlword and mode (keep_step_ahead: only the
+    # delay line's newest entry is written); else, or before anything else is asked of the drives,
+    # the step is undone (undo_step_ahead) and made as usual. The inputs and the plant are bit for
+    # bit those of the ordinary step (tests/test_emulator.py).
+    def step_ahead(self) -> bool:
+        """Make the next period's step with the last outputs' controlword and mode; False (nothing
+        done) when no step can be made ahead: no transport delay, or a drive in a timed transition."""
+        if self._ahead is not None or self._delay_cycles < 1 or self._busy or self._any_stopping:
+            return False
+        self._ahead = (
+            self.plant.snapshot(),
+            self._f.copy(),
+            self._i.copy(),
+            self._delay_head,
+            self.cycle,
+            self.tx.copy(),
+            self.rng.bit_generator.state,
+        )
+        self._advance()
+        self._sample(overspeed_check=False)  # a drive faults only when the step is kept
+        return True
+
+    def keep_step_ahead(self) -> bool:
+        """The outputs now set (set_outputs) take the step made ahead if they command what it
+        assumed: True, the step is theirs. Else it is undone (False): call step()."""
+        ahead = self._ahead
+        if ahead is None:
+            return False
+        rx = self.rx
+        if rx["controlword"].tobytes() + rx["mode"].tobytes() != self._last_command_bytes:
+            self.undo_step_ahead()
+            return False
+        self._ahead = None
+        self.steps_ahead_kept += 1
+        newest = kernels.DELAY_LINE + ahead[3]  # the delay line's entry the step ahead wrote
+        self._i[newest] = rx["target_torque"].astype(np.int32) + rx["torque_offset"]
+        if self._f[kernels.OVERSPEED].any():
+            self._overspeed_faults()
+        return True
+
+    def undo_step_ahead(self) -> None:
+        """Back to before the step made ahead, if one was (nothing else has changed since)."""
+        ahead = self._ahead
+        if ahead is None:
+            return
+        self._ahead = None
+        self.steps_ahead_undone += 1
+        plant_snapshot, f, i, self._delay_head, self.cycle, tx, rng_state = ahead
+        self.plant.restore(plant_snapshot)
+        self._f[:] = f
+        self._i[:] = i
+        self.time_s = self.cycle * self.period_s
+        self.tx[:] = tx
+        self.rng.bit_generator.state = rng_state
+
+    def _advance(self) -> None:
+        """One period: state machines, command, friction, plant (not the sampling)."""
         controlword, mode = self._rx_controlword, self._rx_mode
         # The state machines only run when a controlword or mode changed, or a drive is mid-way
         # through a timed transition (fault reaction, quick stop): a steady cycle costs no Python loop.
@@ -278,7 +347,6 @@ class DriveEmulator:
         plant.step(torque, self.friction_torque_nm)  # friction acts on the motor side (the joint, if rigid)
         self.cycle += 1
         self.time_s = self.cycle * self.period_s
-        self._sample(overspeed_check=True)
 
     def _drive_state_changed(self) -> None:
         """Refresh what the cyclic path reads from the drive objects (enable masks, statuswords)."""
@@ -304,13 +372,17 @@ class DriveEmulator:
         torque_actual = plant.torque_actual_nm(self.motor_torque_nm)
         over = kernels.sample(self.tx, self._f, plant.motor_state, torque_actual, self._sample_flags)
         if over and overspeed_check:
-            for j in np.flatnonzero(self._f[kernels.OVERSPEED]):
-                self.drives[j].fault(ERROR_OVERSPEED)
-            self._drive_state_changed()
+            self._overspeed_faults()
+
+    def _overspeed_faults(self) -> None:
+        for j in np.flatnonzero(self._f[kernels.OVERSPEED]):
+            self.drives[j].fault(ERROR_OVERSPEED)
+        self._drive_state_changed()
 
     # -- events ----------------------------------------------------------------------------------
     def communication_lost(self) -> None:
         """Watchdog expiry: every drive faults, torque goes off and the brakes engage."""
+        self.undo_step_ahead()
         self.communication_faults += 1
         for drive in self.drives:
             drive.fault(ERROR_COMMUNICATION)
@@ -353,6 +425,7 @@ class DriveEmulator:
         self.plant.set_brakes(self._released == 0.0, self.brake_torque_nm, force=True)
 
     def set_payload(self, mass_kg: float, com_m=None) -> None:
+        self.undo_step_ahead()
         payload = Payload(
             mass_kg=float(mass_kg),
             com_m=tuple(com_m) if com_m is not None else self.config.payload.com_m,

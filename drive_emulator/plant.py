@@ -286,6 +286,23 @@ class Plant:
             q[j] = state[0]
             qd[j] = state[1]
 
+    def snapshot(self) -> tuple:
+        """What step() changes (joint states; the flexible joints' buffer), for restore()."""
+        return self._state.copy(), None if self.joints is None else self.joints.buffer.copy()
+
+    def restore(self, snapshot: tuple) -> None:
+        """Back to a snapshot() taken since the last brake or payload change: the joint states reset
+        in PyBullet, which then steps bit for bit as if the steps since had not been made (its
+        multibody step keeps no other state here: tests/test_emulator.py)."""
+        state, joint_buffer = snapshot
+        body, client = self.body, self.client
+        for j, index in enumerate(self.joint_indices):
+            p.resetJointState(body, index, float(state[0, j]), float(state[1, j]), physicsClientId=client)
+        self._state[:] = state
+        if joint_buffer is not None:
+            assert self.joints is not None
+            self.joints.buffer[:] = joint_buffer
+
     @property
     def braked(self) -> np.ndarray:
         return self._braked

@@ -120,6 +120,11 @@ class ShmServer(EmulatorService):
         super().__init__(emulator, clock, faults, lockstep_answer)
         if not spin_us >= 0:
             raise ValueError(f"spin_us must be >= 0, got {spin_us}")
+        # Lockstep, after_step, spinning for the next request: the next step is made while the master
+        # computes, and kept when its outputs come (DriveEmulator.step_ahead). Not with injected
+        # faults, whose schedule acts on the drives between the outputs and the step.
+        self.steps_ahead = clock == "lockstep" and lockstep_answer == "after_step" and spin_us > 0
+        self.steps_ahead = self.steps_ahead and self.faults is None
         self.endpoint = endpoint
         self.spin_s = float(spin_us) * 1e-6
         self.segment, self.path = _create_segment(endpoint)
@@ -249,11 +254,13 @@ class ShmServer(EmulatorService):
             return False
         if not self.serve_one(time.monotonic()):
             time.sleep(TAKE_RETRY_S)  # a writer that died mid-write costs a poll, not a CPU
-        elif self.segment.words[W_REQ_SEQ] != self._seen:
+            return True
+        self.after_reply()
+        if self.segment.words[W_REQ_SEQ] != self._seen:
             # one came while this one was served (an injected stall): the latest outputs now, as
             # the ZeroMQ server drains its queue (a stop requested meanwhile would forget them)
             self.serve_one(time.monotonic())
-        self.step_after_reply()
+            self.after_reply()
         return True
 
     # -- loop ----------------------------------------------------------------------------------------
@@ -286,6 +293,7 @@ class ShmServer(EmulatorService):
         if self.closed:
             return
         self.closed = True
+        self.emulator.undo_step_ahead()  # the plant as the last reply left it (its cycle count too)
         segment = self.segment
         segment.words[W_CLOSED] = 1  # a waiting link sees LinkLost at once
         segment.futex.wake(W_REP_SEQ)

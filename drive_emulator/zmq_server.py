@@ -2,7 +2,7 @@
 
 Lockstep: each fresh "pdo" message advances the plant one period and is answered with the inputs
 sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step running
-once the reply is sent (step_after_reply), beside the master's compute. A repeated cycle number is a retransmission and gets the same answer again
+once the reply is sent (after_reply), beside the master's compute. A repeated cycle number is a retransmission and gets the same answer again
 without stepping (idempotent); an older one is refused as stale, and one more than MAX_CYCLE_JUMP
 ahead as absurd (refused, not adopted: the next valid cycle is served as if it had not come).
 Real time: the plant steps on the server's own deadline clock (absolute deadlines, missed ticks
@@ -108,6 +108,9 @@ class EmulatorService:
         # plant steps once the reply is on its way (step_after_reply), beside the master's compute.
         self.lockstep_answer = lockstep_answer
         self.step_pending = False
+        # Lockstep, after_step: make the next step while the master computes (DriveEmulator.step_ahead);
+        # a server that waits for its next request by spinning turns it on (ShmServer)
+        self.steps_ahead = False
         self.n = emulator.n_drives
         self.faults = faults if faults else None
         self.last_cycle = -1
@@ -133,6 +136,7 @@ class EmulatorService:
             kind = message["type"]
             if kind == "pdo":
                 return self._pdo(message, now_s)
+            self.emulator.undo_step_ahead()  # what follows sees the drives as the last reply left them
             if self.faults is not None:
                 lost, self._reply_delay_s = self.faults.frame_verdict()
                 if lost:
@@ -182,6 +186,8 @@ class EmulatorService:
                         "pdo_errors": sum(d.pdo_errors for d in self.emulator.drives),
                         "sessions": self.sessions,
                         "own_stalls": self.own_stalls,
+                        "steps_ahead_kept": self.emulator.steps_ahead_kept,
+                        "steps_ahead_undone": self.emulator.steps_ahead_undone,
                     }
                 )
             raise MessageError(f"unknown message type {kind!r}; expected one of {messages.CLIENT_TYPES}")
@@ -236,7 +242,8 @@ class EmulatorService:
         """The outputs of the master's cycle ``cycle`` (its session's numbering) through the fault
         schedule to the drives: → (the inputs to answer with, the op_loss faults active), or None
         when an injected fault lost the frame. Every server's process data come through here."""
-        self.step_after_reply()  # a server that has not yet stepped for the last outputs does now
+        if self.step_pending:  # a server that has not yet stepped for the last outputs does now
+            self.after_reply()
         if self.first_cycle is None:
             self.first_cycle, self.first_plant_cycle = cycle, self.emulator.cycle
             if self.faults is not None:
@@ -268,15 +275,18 @@ class EmulatorService:
         if self.clock == "lockstep":
             if self.lockstep_answer == "before_step":
                 self.step_pending = True
-            else:
+            elif not emulator.keep_step_ahead():
                 emulator.step()
         return emulator.tx, lost_op  # the emulator's own inputs: answer with them before its next step
 
-    def step_after_reply(self) -> None:
-        """The lockstep step the last outputs still owe (before_step: called once the reply is out)."""
+    def after_reply(self) -> None:
+        """Once a lockstep reply is out: the step a before_step answer owes its outputs, or else
+        (steps_ahead) the next period's step, made ahead of the outputs it will be kept for."""
         if self.step_pending:
             self.step_pending = False
             self.emulator.step()
+        elif self.steps_ahead:
+            self.emulator.step_ahead()
 
     def short_working_counter(self, lost_op: list) -> tuple[int, list[list[int]]]:
         """An LRW's working counter with these slaves out of OP (+3 per slave in OP; a SAFE-OP slave
@@ -392,7 +402,7 @@ class ZmqServer(EmulatorService):
                 self._delayed.append((due_ns, frames[:-1] + [reply]))
             else:
                 self.socket.send_multipart(frames[:-1] + [reply])
-            self.step_after_reply()
+            self.after_reply()
 
     def _send_delayed(self, now_ns: int) -> int:
         """Send the held replies that are due; → ns until the next one (or a large number)."""

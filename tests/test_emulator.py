@@ -230,3 +230,49 @@ def test_set_payload_keeps_state_and_changes_dynamics(emulator, home_q):
     assert np.abs(after - before).max() > 1.0
     with pytest.raises(ValueError, match="mass_kg"):
         emulator.set_payload(-1.0)
+
+
+def _overspeed_sequence(n, cycles):
+    """Enable, then drive 0 at twice its max torque until its overspeed monitor faults it."""
+    images = rx_sequence(n, cycles, seed=3)
+    for rx in images[6:]:
+        rx["target_torque"][0] = 2000
+    return images
+
+
+@pytest.mark.parametrize("drives_file", ["drives.toml", "drives_flexible.toml"])
+@pytest.mark.parametrize("sequence", ["quick_stop", "overspeed"])
+def test_a_step_made_ahead_is_the_step_made_after(
+    drives_file, sequence, arm6_drives_path, make_emulator, home_q
+):
+    """A lockstep server's step made ahead of the outputs (DriveEmulator.step_ahead) and kept when
+    they command the same, or undone when they do not or a parameter is read between: the inputs,
+    the plant and every per-cycle number are bit for bit those of the ordinary step, over enable,
+    quick stop, re-enable and an overspeed fault, with noise, on rigid and flexible joints."""
+    config_path = arm6_drives_path.parent / drives_file
+    images = rx_sequence(6, 400, seed=5) if sequence == "quick_stop" else _overspeed_sequence(6, 1500)
+    runs = []
+    for ahead in (False, True):
+        emulator = make_emulator(load_emulator_config(config_path), home_q)
+        digest = []
+        for k, rx in enumerate(images):
+            if ahead:
+                emulator.set_outputs(rx)
+                if not emulator.keep_step_ahead():
+                    emulator.step()
+                tx = pdo.copy_image(emulator.tx)
+                digest.append(tx.tobytes() + emulator.plant.motor_state.tobytes())
+                emulator.step_ahead()
+                if k % 97 == 50:  # an SDO read between two cycles sees the drives as the reply left them
+                    assert emulator.object_dictionary(1).read(cia402.POSITION_ACTUAL, 0) == tx["position"][1]
+            else:
+                tx = emulator.exchange(rx)
+                digest.append(tx.tobytes() + emulator.plant.motor_state.tobytes())
+        emulator.undo_step_ahead()
+        digest.append(emulator._f.tobytes() + emulator.plant.q.tobytes() + bytes([emulator.cycle % 256]))
+        runs.append(digest)
+        if ahead:
+            assert emulator.steps_ahead_kept > len(images) * 0.8 and emulator.steps_ahead_undone >= 3
+    assert [k for k, (a, b) in enumerate(zip(*runs)) if a != b] == []
+    if sequence == "overspeed":
+        assert np.frombuffer(runs[1][-2][: pdo.TXPDO.itemsize * 6], pdo.TXPDO)["error_code"][0] == 0x8400

@@ -113,6 +113,8 @@ def test_shm_and_zmq_answer_alike(shm_emulator, tmp_path):
         status = np.frombuffer(a[-1], pdo.TXPDO)["statusword"]
         assert np.all(status & 0x6F == 0x27)  # the drives really are in Operation enabled
         assert shm.plant_cycle == 300
+        stats = shm.emulator_request({"type": "stats"})  # the server made its steps ahead (and undid it)
+        assert stats["steps_ahead_kept"] > 250 and stats["steps_ahead_undone"] >= 3, stats
         shm.send(pdo.rx_image(N))  # the pipelined halves
         assert shm.receive().shape == (N,)
         assert shm.emulator_request({"type": "stats"})["plant_cycle"] == 301
