@@ -138,7 +138,10 @@ class DriveEmulator:
         self._stop_limit = int(round(QUICK_STOP_TIMEOUT_S / config.period_s))
         self._last_command_bytes = b""
         self._delay_cycles = delay
-        self._ahead: tuple | None = None  # a step made ahead of its outputs (step_ahead) and its undo
+        # a step made ahead of its outputs (step_ahead): the delay line's head and the cycle before
+        # it, and its undo (the buffers as they were)
+        self._ahead: tuple[int, int] | None = None
+        self._saved_f, self._saved_i = np.zeros_like(self._f), np.zeros_like(self._i)
         self.steps_ahead_kept = 0
         self.steps_ahead_undone = 0
         self._prepare_cycle_buffers()
@@ -250,45 +253,38 @@ class DriveEmulator:
     # -- a lockstep step made ahead of its outputs ---------------------------------------------------
     # A torque acts `delay` cycles after it is received, so with a delay of one or more, the next
     # period's physics does not depend on the next outputs' torque, only on their controlword and
-    # mode. A lockstep server can make the next step while the master computes (step_ahead), and
-    # keep it when the outputs come with the same controlword and mode (keep_step_ahead: only the
-    # delay line's newest entry is written); else, or before anything else is asked of the drives,
-    # the step is undone (undo_step_ahead) and made as usual. The inputs and the plant are bit for
-    # bit those of the ordinary step (tests/test_emulator.py).
+    # mode. A lockstep server can make the next period's step while the master computes
+    # (step_ahead), and keep it when the outputs come with the same controlword and mode
+    # (keep_step_ahead: their torque goes into the delay line, the inputs are sampled); else, or
+    # before anything else is asked of the drives, the step is undone (undo_step_ahead) and made as
+    # usual. The inputs and the plant are bit for bit those of the ordinary step (tests/test_emulator.py).
     def step_ahead(self) -> bool:
-        """Make the next period's step with the last outputs' controlword and mode; False (nothing
-        done) when no step can be made ahead: no transport delay, or a drive in a timed transition."""
+        """Make the next period's step (not its sampling) with the last outputs' controlword and
+        mode; False (nothing done) when no step can be made ahead: no transport delay, or a drive
+        in a timed transition."""
         if self._ahead is not None or self._delay_cycles < 1 or self._busy or self._any_stopping:
             return False
-        self._ahead = (
-            self.plant.snapshot(),
-            self._f.copy(),
-            self._i.copy(),
-            self._delay_head,
-            self.cycle,
-            self.tx.copy(),
-            self.rng.bit_generator.state,
-        )
+        self._ahead = (self._delay_head, self.cycle)
+        self.plant.save()
+        np.copyto(self._saved_f, self._f)
+        np.copyto(self._saved_i, self._i)
         self._advance()
-        self._sample(overspeed_check=False)  # a drive faults only when the step is kept
         return True
 
     def keep_step_ahead(self) -> bool:
         """The outputs now set (set_outputs) take the step made ahead if they command what it
-        assumed: True, the step is theirs. Else it is undone (False): call step()."""
+        assumed: True, the step is theirs and the inputs are sampled. Else it is undone (False):
+        call step()."""
         ahead = self._ahead
         if ahead is None:
             return False
-        rx = self.rx
-        if rx["controlword"].tobytes() + rx["mode"].tobytes() != self._last_command_bytes:
+        if self._rx_controlword.tobytes() + self._rx_mode.tobytes() != self._last_command_bytes:
             self.undo_step_ahead()
             return False
         self._ahead = None
         self.steps_ahead_kept += 1
-        newest = kernels.DELAY_LINE + ahead[3]  # the delay line's entry the step ahead wrote
-        self._i[newest] = rx["target_torque"].astype(np.int32) + rx["torque_offset"]
-        if self._f[kernels.OVERSPEED].any():
-            self._overspeed_faults()
+        kernels.enqueue(self.rx, self._i, kernels.DELAY_LINE + ahead[0])  # the entry the step wrote
+        self._sample(overspeed_check=True)
         return True
 
     def undo_step_ahead(self) -> None:
@@ -298,13 +294,11 @@ class DriveEmulator:
             return
         self._ahead = None
         self.steps_ahead_undone += 1
-        plant_snapshot, f, i, self._delay_head, self.cycle, tx, rng_state = ahead
-        self.plant.restore(plant_snapshot)
-        self._f[:] = f
-        self._i[:] = i
+        self._delay_head, self.cycle = ahead
         self.time_s = self.cycle * self.period_s
-        self.tx[:] = tx
-        self.rng.bit_generator.state = rng_state
+        self.plant.restore()
+        np.copyto(self._f, self._saved_f)
+        np.copyto(self._i, self._saved_i)
 
     def _advance(self) -> None:
         """One period: state machines, command, friction, plant (not the sampling)."""

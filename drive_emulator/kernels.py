@@ -60,16 +60,22 @@ def _kernel(signature):
     return numba.njit(signature, cache=True, nogil=True, fastmath=False)
 
 
+@_kernel(void(_RX, int32[:, ::1], int64))
+def enqueue(rx, ints, row):
+    """The outputs' target + offset (per mille) into the delay line's entry `row`."""
+    for j in range(ints.shape[1]):
+        ints[row, j] = np.int32(rx[j].target_torque) + np.int32(rx[j].torque_offset)
+
+
 @_kernel(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]))
 def command(rx, ints, head, f, motor):
     """This cycle's command into the delay line, the one from `delay` cycles ago out: the motor
     torque, and the transcendentals' arguments from the motor state (rows q, q̇). Returns the new head."""
     depth = ints.shape[0] - DELAY_LINE
-    write = DELAY_LINE + head
+    enqueue(rx, ints, DELAY_LINE + head)
     head = (head + 1) % depth
     read = DELAY_LINE + head
     for j in range(f.shape[1]):
-        ints[write, j] = np.int32(rx[j].target_torque) + np.int32(rx[j].torque_offset)
         # permille = min(max(delayed, −limit), limit); torque = permille · N·m/‰ · enabled
         limit = ints[LIMIT_PERMILLE, j]
         permille = np.minimum(np.maximum(ints[read, j], -limit), limit)

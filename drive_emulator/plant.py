@@ -86,9 +86,11 @@ class Plant:
         self._no_qdd = np.zeros(self.n)  # the kernel's q̈ without armature (unused)
         self._state = np.zeros((2, self.n))  # rows q, q̇ (what read_state writes)
         self._q, self._qd = self._state
+        self._saved_state = np.zeros_like(self._state)  # save() / restore()
         self.client = p.connect(p.DIRECT)
         self._urdf_file = None
         self.joints = None if config.flexible is None else FlexibleJoints(config.flexible)
+        self._saved_joints = None if self.joints is None else np.zeros_like(self.joints.buffer)
         self.substeps = 1
         q0 = np.zeros(self.n) if initial_q is None else np.asarray(initial_q, float)
         self._build(q0, np.zeros(self.n))
@@ -286,22 +288,22 @@ class Plant:
             q[j] = state[0]
             qd[j] = state[1]
 
-    def snapshot(self) -> tuple:
-        """What step() changes (joint states; the flexible joints' buffer), for restore()."""
-        return self._state.copy(), None if self.joints is None else self.joints.buffer.copy()
+    def save(self) -> None:
+        """Keep what step() changes (joint states; the flexible joints' buffer) for restore()."""
+        np.copyto(self._saved_state, self._state)
+        if self.joints is not None and self._saved_joints is not None:
+            np.copyto(self._saved_joints, self.joints.buffer)
 
-    def restore(self, snapshot: tuple) -> None:
-        """Back to a snapshot() taken since the last brake or payload change: the joint states reset
-        in PyBullet, which then steps bit for bit as if the steps since had not been made (its
+    def restore(self) -> None:
+        """Back to the last save(), made since the last brake or payload change: the joint states
+        reset in PyBullet, which then steps bit for bit as if the steps since had not been made (its
         multibody step keeps no other state here: tests/test_emulator.py)."""
-        state, joint_buffer = snapshot
-        body, client = self.body, self.client
+        state, body, client = self._saved_state, self.body, self.client
         for j, index in enumerate(self.joint_indices):
             p.resetJointState(body, index, float(state[0, j]), float(state[1, j]), physicsClientId=client)
-        self._state[:] = state
-        if joint_buffer is not None:
-            assert self.joints is not None
-            self.joints.buffer[:] = joint_buffer
+        np.copyto(self._state, state)
+        if self.joints is not None and self._saved_joints is not None:
+            np.copyto(self.joints.buffer, self._saved_joints)
 
     @property
     def braked(self) -> np.ndarray:
