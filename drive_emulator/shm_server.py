@@ -5,7 +5,9 @@ transport/shm_link.py for a controller on this machine.
 Lockstep: each request with process data advances the plant one period and is answered with the
 inputs sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step
 running once the reply is published, while the controller computes (the slot's sequence number
-makes every request fresh: there are no retransmissions to recognise). Real time: the plant steps on the server's deadline clock; process
+makes every request fresh: there are no retransmissions to recognise). With after_step, a server
+that spins for its next request makes the next step ahead, while the controller computes, and keeps
+it for the outputs that come if they command the same (DriveEmulator.step_ahead: the same answers). Real time: the plant steps on the server's deadline clock; process
 data latch the outputs and are answered at once with the latest inputs. The watchdogs are the
 ZeroMQ server's (lockstep_watchdog_timeout_s, watchdog_timeout_s).
 

@@ -7,7 +7,8 @@ into a preallocated cycle record, a few µs under the GIL) and pushes the record
 file in its own process and publishes it with the channels of hil/telemetry.py (``source =
 "emulator"``: no reference, observer or loop timing — the emulator has none). A sample may mix
 two consecutive plant steps: the thread does not lock against the plant loop, which it must
-never delay.
+never delay; in lockstep over shared memory, it may show a step made ahead that is then undone
+(DriveEmulator.step_ahead), one period later than the drives' answer.
 """
 
 from __future__ import annotations
