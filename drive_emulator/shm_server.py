@@ -6,10 +6,11 @@ Lockstep: each request with process data advances the plant one period and is an
 inputs sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step
 running once the reply is published, while the controller computes (the slot's sequence number
 makes every request fresh: there are no retransmissions to recognise). With after_step, a server
-that spins for its next request makes the next step ahead, while the controller computes, and keeps
-it for the outputs that come if they command the same (DriveEmulator.step_ahead: the same answers). Real time: the plant steps on the server's deadline clock; process
-data latch the outputs and are answered at once with the latest inputs. The watchdogs are the
-ZeroMQ server's (lockstep_watchdog_timeout_s, watchdog_timeout_s).
+that spins for its next request makes the next step ahead, while the controller computes, and
+keeps it for the outputs that come if they command the same (DriveEmulator.step_ahead: the same
+answers). Real time: the plant steps on the server's deadline clock; process data latch the outputs
+and are answered at once with the latest inputs. The watchdogs are the ZeroMQ server's
+(lockstep_watchdog_timeout_s, watchdog_timeout_s).
 
 Faults (drive_emulator/faults.py) are the ZeroMQ server's, through the same process-data path
 (EmulatorService.process_data): a lost frame or message is taken and never answered; a delayed

@@ -2,9 +2,10 @@
 
 Lockstep: each fresh "pdo" message advances the plant one period and is answered with the inputs
 sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step running
-once the reply is sent (after_reply), beside the master's compute. A repeated cycle number is a retransmission and gets the same answer again
-without stepping (idempotent); an older one is refused as stale, and one more than MAX_CYCLE_JUMP
-ahead as absurd (refused, not adopted: the next valid cycle is served as if it had not come).
+once the reply is sent (after_reply), beside the master's compute. A repeated cycle number is a
+retransmission and gets the same answer again without stepping (idempotent); an older one is
+refused as stale, and one more than MAX_CYCLE_JUMP ahead as absurd (refused, not adopted: the next
+valid cycle is served as if it had not come).
 Real time: the plant steps on the server's own deadline clock (absolute deadlines, missed ticks
 skipped and counted) with a zero-order hold on the latest outputs; each "pdo" message latches its
 outputs and is answered at once with the latest inputs — a late controller has physical consequences.
@@ -105,7 +106,7 @@ class EmulatorService:
         self.emulator = emulator
         self.clock = clock
         # Lockstep, before_step: a reply carries the inputs sampled before its outputs act, and the
-        # plant steps once the reply is on its way (step_after_reply), beside the master's compute.
+        # plant steps once the reply is on its way (after_reply), beside the master's compute.
         self.lockstep_answer = lockstep_answer
         self.step_pending = False
         # Lockstep, after_step: make the next step while the master computes (DriveEmulator.step_ahead);
