@@ -278,7 +278,7 @@ class DriveEmulator:
         ahead = self._ahead
         if ahead is None:
             return False
-        if self._rx_controlword.tobytes() + self._rx_mode.tobytes() != self._last_command_bytes:
+        if self._command_bytes() != self._last_command_bytes:
             self.undo_step_ahead()
             return False
         self._ahead = None
@@ -300,12 +300,17 @@ class DriveEmulator:
         np.copyto(self._f, self._saved_f)
         np.copyto(self._i, self._saved_i)
 
+    def _command_bytes(self) -> bytes:
+        """The outputs' controlword and mode, as bytes: what the state machines were last run on
+        is compared with them."""
+        return self._rx_controlword.tobytes() + self._rx_mode.tobytes()
+
     def _advance(self) -> None:
         """One period: state machines, command, friction, plant (not the sampling)."""
         controlword, mode = self._rx_controlword, self._rx_mode
         # The state machines only run when a controlword or mode changed, or a drive is mid-way
         # through a timed transition (fault reaction, quick stop): a steady cycle costs no Python loop.
-        command_bytes = controlword.tobytes() + mode.tobytes()
+        command_bytes = self._command_bytes()
         if self._busy or command_bytes != self._last_command_bytes:
             for i, drive in enumerate(self.drives):
                 drive.apply_mode(int(mode[i]))

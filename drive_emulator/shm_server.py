@@ -126,8 +126,9 @@ class ShmServer(EmulatorService):
         # Lockstep, after_step, spinning for the next request: the next step is made while the master
         # computes, and kept when its outputs come (DriveEmulator.step_ahead). Not with injected
         # faults, whose schedule acts on the drives between the outputs and the step.
-        self.steps_ahead = clock == "lockstep" and lockstep_answer == "after_step" and spin_us > 0
-        self.steps_ahead = self.steps_ahead and self.faults is None
+        self.steps_ahead = (
+            clock == "lockstep" and lockstep_answer == "after_step" and spin_us > 0 and self.faults is None
+        )
         self.endpoint = endpoint
         self.spin_s = float(spin_us) * 1e-6
         self.segment, self.path = _create_segment(endpoint)

@@ -195,7 +195,7 @@ def test_fourier_excitation_derivatives_and_rest(limits):
 
 
 def test_optimised_excitation(nominal, limits, base, optimised):
-    exc, _elapsed = optimised
+    exc, _ = optimised
     assert exc.meta["stopped_by"] == "evaluations"
     assert exc.meta["evaluations"] == OPTIMISATION_EVALUATIONS
     exc.check_limits(limits)
