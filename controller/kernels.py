@@ -1,9 +1,9 @@
 """The control laws' per-cycle arithmetic, compiled with numba.
 
 Six joints of elementwise arithmetic done as numpy calls cost about forty ufunc dispatches per
-cycle (0.3-1.5 µs each on the 2-core VM), several times pinocchio's own crba + rnea. Here each law's
-arithmetic is one or two compiled calls. The results are the same bits as the numpy code they
-replace: the same IEEE operations in the same order per element (the comments give each
+cycle (0.3-1.5 µs each on the 2-core VM), several times pinocchio's own crba + rnea. Here a law's
+step is one compiled call after pinocchio's two. The results are the same bits as the numpy code
+they replace: the same IEEE operations in the same order per element (the comments give each
 expression's grouping), no fastmath (no fused multiply-add, no reassociation), with two
 exceptions that round differently in the last bit: tanh is glibc's (numpy's SIMD tanh differs from
 it in about a quarter of all inputs) and M a is summed in joint order (OpenBLAS's dgemv orders and
@@ -25,10 +25,10 @@ __all__ = [
     "stdo_update",
     "ndo_update",
     "feedback_accel",
-    "stdo_feedback",
-    "ndo_feedback",
-    "pid_feedback",
     "nominal_torque",
+    "stdo_torque",
+    "ndo_torque",
+    "pid_torque",
     "friction_sign",
     "friction_torque",
     "solve_spd",
@@ -105,41 +105,6 @@ def feedback_accel(q, qd, q_d, qd_d, qdd_d, d_hat, kq, kv, a_out):
         a_out[i] = _feedback_joint(q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], kq[i], kv[i])
 
 
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M})")
-def stdo_feedback(q, qd, q_d, qd_d, qdd_d, command, w_hat, d_hat, gains):
-    """PPC+STDO's step before pinocchio, in place: the observer's update (ŵ, d̂) with the command
-    of step k − delay, then this step's acceleration command with the new d̂ written over it.
-    ``gains`` rows STDO_ROWS + (kq, kv)."""
-    for i in range(q.shape[0]):
-        w_hat[i], d_hat[i] = _stdo_joint(qd[i], command[i], w_hat[i], d_hat[i], gains[:, i])
-        command[i] = _feedback_joint(
-            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
-        )
-
-
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M})")
-def ndo_feedback(q, qd, q_d, qd_d, qdd_d, command, z, qd_prev, d_hat, gains):
-    """IDC+NDO's step before pinocchio, in place: the NDO's update (z, q̇_prev, d̂) with the command
-    of step k − delay, then this step's acceleration command written over it. ``gains`` rows
-    NDO_ROWS + (kp, kd)."""
-    for i in range(q.shape[0]):
-        z[i], d_hat[i] = _ndo_joint(qd[i], command[i], z[i], qd_prev[i], gains[:, i])
-        qd_prev[i] = qd[i]
-        command[i] = _feedback_joint(
-            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
-        )
-
-
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M})")
-def pid_feedback(q, qd, q_d, qd_d, qdd_d, integral, a_out, gains):
-    """IDC's acceleration command (eq. 22) with its backward-Euler integral, in place:
-    I += h e; a = ((kp e + ki I) + kd ė) + q̈_d; ``gains`` rows (h, kp, ki, kd)."""
-    for i in range(q.shape[0]):
-        e = q_d[i] - q[i]
-        integral[i] = gains[0, i] * e + integral[i]
-        a_out[i] = gains[1, i] * e + gains[2, i] * integral[i] + (qd_d[i] - qd[i]) * gains[3, i] + qdd_d[i]
-
-
 @_inline
 def _sign(qd, inv_v):
     """sign(q̇) of the friction model: tanh(q̇/v) when smoothed (inv_v = 1/v > 0), else exact."""
@@ -166,8 +131,8 @@ def friction_torque(qd, inv_v, friction, out):
         out[i] = _friction_joint(qd[i], inv_v, friction[0, i], friction[1, i], friction[2, i], friction[3, i])
 
 
-@_kernel(f"void({_M}, {_V}, {_V}, {_V}, float64, {_M}, {_V})")
-def nominal_torque(m, a, n_hat, qd, inv_v, friction, tau):
+@_inline
+def _nominal_torque(m, a, n_hat, qd, inv_v, friction, tau):
     """τ = M a + n̂ into ``tau``, with n̂ += f(q̇) first (n̂ is rnea's C q̇ + G, completed in place)
     and M made symmetric first (its strict lower triangle copied from the upper one, which CRBA
     fills). M a is summed in joint order, which rounds differently from BLAS's dgemv."""
@@ -183,6 +148,57 @@ def nominal_torque(m, a, n_hat, qd, inv_v, friction, tau):
         for j in range(n):
             acc += m[i, j] * a[j]
         tau[i] = acc + n_hat[i]
+
+
+@_kernel(f"void({_M}, {_V}, {_V}, {_V}, float64, {_M}, {_V})")
+def nominal_torque(m, a, n_hat, qd, inv_v, friction, tau):
+    """τ = M a + n̂ (``_nominal_torque``), the law's acceleration command given."""
+    _nominal_torque(m, a, n_hat, qd, inv_v, friction, tau)
+
+
+# A law's step after pinocchio's crba and rnea, in one compiled call each: its observer's update with
+# the command of step k − delay, this step's acceleration command a written over it, and
+# τ = M a + n̂ (one call, not two: a call's dispatch costs more than its arithmetic, and grows with
+# its number of array arguments). ``qd_n`` is the velocity n̂ is taken at (the friction's).
+_LAW = f"{_M}, {_V}, {_V}, float64, {_M}, {_V}"  # m, n_hat, qd_n, inv_v, friction, tau
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M}, {_LAW})")
+def stdo_torque(q, qd, q_d, qd_d, qdd_d, command, w_hat, d_hat, gains, m, n_hat, qd_n, inv_v, friction, tau):
+    """PPC+STDO's step, in place: the observer's update (ŵ, d̂), the command, τ. ``gains`` rows
+    STDO_ROWS + (kq, kv)."""
+    for i in range(q.shape[0]):
+        w_hat[i], d_hat[i] = _stdo_joint(qd[i], command[i], w_hat[i], d_hat[i], gains[:, i])
+        command[i] = _feedback_joint(
+            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
+        )
+    _nominal_torque(m, command, n_hat, qd_n, inv_v, friction, tau)
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M}, {_LAW})")
+def ndo_torque(
+    q, qd, q_d, qd_d, qdd_d, command, z, qd_prev, d_hat, gains, m, n_hat, qd_n, inv_v, friction, tau
+):
+    """IDC+NDO's step, in place: the NDO's update (z, q̇_prev, d̂), the command, τ. ``gains`` rows
+    NDO_ROWS + (kp, kd)."""
+    for i in range(q.shape[0]):
+        z[i], d_hat[i] = _ndo_joint(qd[i], command[i], z[i], qd_prev[i], gains[:, i])
+        qd_prev[i] = qd[i]
+        command[i] = _feedback_joint(
+            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
+        )
+    _nominal_torque(m, command, n_hat, qd_n, inv_v, friction, tau)
+
+
+@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M}, {_LAW})")
+def pid_torque(q, qd, q_d, qd_d, qdd_d, integral, a_out, gains, m, n_hat, qd_n, inv_v, friction, tau):
+    """IDC's step (eq. 22), in place: I += h e; a = ((kp e + ki I) + kd ė) + q̈_d; τ. ``gains`` rows
+    (h, kp, ki, kd)."""
+    for i in range(q.shape[0]):
+        e = q_d[i] - q[i]
+        integral[i] = gains[0, i] * e + integral[i]
+        a_out[i] = gains[1, i] * e + gains[2, i] * integral[i] + (qd_d[i] - qd[i]) * gains[3, i] + qdd_d[i]
+    _nominal_torque(m, a_out, n_hat, qd_n, inv_v, friction, tau)
 
 
 @_kernel(f"boolean({_M}, {_V}, {_V}, {_M}, {_V})")

@@ -160,23 +160,27 @@ class _ObserverLaw:
 
     def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
         """The observer's update with the command of step k − delay, this step's acceleration
-        command a = ((kq e + kv ė) + q̈_d) − d̂ with the new d̂ (one compiled call, written over the
-        old command in the history), then τ = M(q) a + n̂ with n̂ at the measured or the desired
-        state (``nominal_at_desired``)."""
-        k = self._k
-        a = self._hist[k % self.input_delay_steps]
-        if k >= self.input_delay_steps:
-            self.observer.fused_update(q, qd, q_d, qd_d, qdd_d, a, self._gains)
-        else:  # no torque of ours has reached the plant yet: track the velocity, keep d̂ = 0
+        command a = ((kq e + kv ė) + q̈_d) − d̂ with the new d̂ (written over the old command in the
+        history), then τ = M(q) a + n̂ with n̂ at the measured or the desired state
+        (``nominal_at_desired``): pinocchio's crba and rnea, then one compiled call."""
+        k, delay = self._k, self.input_delay_steps
+        a = self._hist[k % delay]
+        q_n, qd_n = (q_d, qd_d) if self.nominal_at_desired else (q, qd)
+        self._k = k + 1
+        if k < delay:  # no torque of ours has reached the plant yet: track the velocity, keep d̂ = 0
             self.observer.reset(qd)
             kernels.feedback_accel(
                 q, qd, q_d, qd_d, qdd_d, self.observer.d_hat, self._gains[-2], self._gains[-1], a
             )
-        self._k = k + 1
-        if self.nominal_at_desired:
-            tau, self._last_m, self._last_n = self.model.computed_torque(q, a, q_d, qd_d)
-        else:
-            tau, self._last_m, self._last_n = self.model.computed_torque(q, a, q, qd)
+            tau, self._last_m, self._last_n = self.model.computed_torque(q, a, q_n, qd_n)
+            return tau
+        model = self.model
+        m, n_hat = model.mass_and_bias(q, q_n, qd_n)
+        tau = np.empty(self.n)
+        self.observer.fused_torque(
+            q, qd, q_d, qd_d, qdd_d, a, self._gains, m, n_hat, qd_n, model.friction, tau
+        )
+        self._last_m, self._last_n = m, n_hat
         return tau
 
     def set_applied_torque(self, tau_applied: np.ndarray) -> None:
@@ -209,7 +213,7 @@ class IdcPid:
         self.kd = _gain_vector("kd", kd, n)
         self._integral = np.zeros(n)  # Σ h·e_k  [rad·s]
         self.d_hat = np.zeros(n)
-        self._gains = np.stack([np.full(n, self.period_s), self.kp, self.ki, self.kd])  # kernels.pid_feedback
+        self._gains = np.stack([np.full(n, self.period_s), self.kp, self.ki, self.kd])  # kernels.pid_torque
         self._a = np.empty(n)
 
     @property
@@ -221,8 +225,15 @@ class IdcPid:
         self._integral = np.zeros(self.n)
 
     def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
-        kernels.pid_feedback(q, qd, q_d, qd_d, qdd_d, self._integral, self._a, self._gains)
-        return self.model.computed_torque(q, self._a, q, qd)[0]
+        model = self.model
+        m, n_hat = model.mass_and_bias(q, q, qd)
+        tau = np.empty(self.n)
+        friction = model.friction
+        kernels.pid_torque(
+            q, qd, q_d, qd_d, qdd_d, self._integral, self._a, self._gains,
+            m, n_hat, qd, friction.inv_v, friction.table, tau,
+        )  # fmt: skip
+        return tau
 
     def set_applied_torque(self, tau_applied: np.ndarray) -> None:
         pass  # no observer

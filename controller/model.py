@@ -99,12 +99,18 @@ class RigidBodyModel:
         (eqs. 21-23, n̂ at the measured or the desired state). Returns (τ, M(q), n̂), each fresh:
         ``mass_matrix(q).dot(a) + nonlinear_effects(q_n, qd_n)`` in one compiled call after
         pinocchio's two (kernels.nominal_torque; M a summed in joint order, not by BLAS)."""
-        pin_model, data = self.pin_model, self.data
-        m = pin.crba(pin_model, data, q)
-        n_hat = pin.rnea(pin_model, data, q_n, qd_n, self._zero)
+        m, n_hat = self.mass_and_bias(q, q_n, qd_n)
         tau = np.empty(self._n)
         kernels.nominal_torque(m, a, n_hat, qd_n, self.friction.inv_v, self.friction.table, tau)
         return tau, m, n_hat
+
+    def mass_and_bias(
+        self, q: np.ndarray, q_n: np.ndarray, qd_n: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(M(q) with only its upper triangle filled, as CRBA leaves it; C(q_n, q̇_n) q̇_n + G(q_n)),
+        each fresh: pinocchio's two calls of a law's step, which completes both (kernels.py)."""
+        pin_model, data = self.pin_model, self.data
+        return pin.crba(pin_model, data, q), pin.rnea(pin_model, data, q_n, qd_n, self._zero)
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """G(q) [N·m]."""
