@@ -136,7 +136,7 @@ class DriveEmulator:
         self.max_torque_nm = self.scaling.max_torque_nm
         self._stop_cycles = np.zeros(n, dtype=np.int64)
         self._stop_limit = int(round(QUICK_STOP_TIMEOUT_S / config.period_s))
-        self._last_command_bytes = b""
+        self._i[kernels.APPLIED_CONTROLWORD] = -1  # no controlword yet: the first step runs the machines
         self._delay_cycles = delay
         # a step made ahead of its outputs (step_ahead): the delay line's head and the cycle before
         # it, and its undo (the buffers as they were)
@@ -278,12 +278,11 @@ class DriveEmulator:
         ahead = self._ahead
         if ahead is None:
             return False
-        if self._command_bytes() != self._last_command_bytes:
+        if not kernels.enqueue(self.rx, self._i, kernels.DELAY_LINE + ahead[0]):  # the step's entry
             self.undo_step_ahead()
             return False
         self._ahead = None
         self.steps_ahead_kept += 1
-        kernels.enqueue(self.rx, self._i, kernels.DELAY_LINE + ahead[0])  # the entry the step wrote
         self._sample(overspeed_check=True)
         return True
 
@@ -300,30 +299,34 @@ class DriveEmulator:
         np.copyto(self._f, self._saved_f)
         np.copyto(self._i, self._saved_i)
 
-    def _command_bytes(self) -> bytes:
-        """The outputs' controlword and mode, as bytes: what the state machines were last run on
-        is compared with them."""
-        return self._rx_controlword.tobytes() + self._rx_mode.tobytes()
+    def _run_state_machines(self) -> None:
+        """Each drive's mode and controlword applied; what they ran on kept (kernels.enqueue
+        compares the next outputs with it)."""
+        controlword, mode = self._rx_controlword, self._rx_mode
+        for i, drive in enumerate(self.drives):
+            drive.apply_mode(int(mode[i]))
+            drive.apply_controlword(int(controlword[i]))
+        self._i[kernels.APPLIED_CONTROLWORD] = controlword
+        self._i[kernels.APPLIED_MODE] = mode
+        self._drive_state_changed()
 
     def _advance(self) -> None:
         """One period: state machines, command, friction, plant (not the sampling)."""
-        controlword, mode = self._rx_controlword, self._rx_mode
-        # The state machines only run when a controlword or mode changed, or a drive is mid-way
-        # through a timed transition (fault reaction, quick stop): a steady cycle costs no Python loop.
-        command_bytes = self._command_bytes()
-        if self._busy or command_bytes != self._last_command_bytes:
-            for i, drive in enumerate(self.drives):
-                drive.apply_mode(int(mode[i]))
-                drive.apply_controlword(int(controlword[i]))
-            self._last_command_bytes = command_bytes
-            self._drive_state_changed()
-
+        # The state machines only run when a controlword or mode changed (kernels.command says so,
+        # having done nothing), or a drive is mid-way through a timed transition (fault reaction,
+        # quick stop): a steady cycle costs no Python loop.
+        if self._busy:
+            self._run_state_machines()
         # Transport delay (the command received now acts `delay` cycles later), saturation at 0x6072,
         # enable; and the arguments of the friction's transcendentals (kernels.command).
         plant = self.plant
         # rows q, q̇ as the drive's own (motor) encoder sees them; the link's if rigid
         motor = plant.motor_state
-        self._delay_head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
+        head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
+        if head < 0:
+            self._run_state_machines()
+            head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
+        self._delay_head = head
         torque = self.motor_torque_nm
         if self._any_stopping:
             qd = plant.motor_qd

@@ -42,7 +42,8 @@ ROWS = 30
 
 # -- rows of the emulator's int32 buffer (DriveEmulator._i) -----------------------------------------
 LIMIT_PERMILLE = 0  # 0x6072 per drive
-DELAY_LINE = 1  # delay + 1 rows: target + offset per mille, a ring (the head is passed in)
+APPLIED_CONTROLWORD, APPLIED_MODE = 1, 2  # what the state machines last ran on (−1: not yet)
+DELAY_LINE = 3  # delay + 1 rows: target + offset per mille, a ring (the head is passed in)
 
 # -- bits of `sample`'s flags -----------------------------------------------------------------------
 NOISE_POSITION, NOISE_VELOCITY, NOISE_TORQUE, ENCODER_GLITCH = 1, 2, 4, 8
@@ -60,19 +61,29 @@ def _kernel(signature):
     return numba.njit(signature, cache=True, nogil=True, fastmath=False)
 
 
-@_kernel(void(_RX, int32[:, ::1], int64))
+@_kernel(boolean(_RX, int32[:, ::1], int64))
 def enqueue(rx, ints, row):
-    """The outputs' target + offset (per mille) into the delay line's entry `row`."""
+    """The outputs' target + offset (per mille) into the delay line's entry `row`, if their
+    controlwords and modes are those the state machines last ran on; else False, nothing written."""
+    for j in range(ints.shape[1]):
+        if (
+            np.int32(rx[j].controlword) != ints[APPLIED_CONTROLWORD, j]
+            or np.int32(rx[j].mode) != ints[APPLIED_MODE, j]
+        ):
+            return False
     for j in range(ints.shape[1]):
         ints[row, j] = np.int32(rx[j].target_torque) + np.int32(rx[j].torque_offset)
+    return True
 
 
 @_kernel(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]))
 def command(rx, ints, head, f, motor):
     """This cycle's command into the delay line, the one from `delay` cycles ago out: the motor
-    torque, and the transcendentals' arguments from the motor state (rows q, q̇). Returns the new head."""
+    torque, and the transcendentals' arguments from the motor state (rows q, q̇). Returns the new
+    head; −1, nothing done, when a controlword or mode changed (the state machines run first)."""
     depth = ints.shape[0] - DELAY_LINE
-    enqueue(rx, ints, DELAY_LINE + head)
+    if not enqueue(rx, ints, DELAY_LINE + head):
+        return -1
     head = (head + 1) % depth
     read = DELAY_LINE + head
     for j in range(f.shape[1]):
