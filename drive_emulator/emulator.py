@@ -128,6 +128,7 @@ class DriveEmulator:
         self._delay_head = 0
         self.motor_torque_nm = f[kernels.MOTOR_TORQUE]  # joint side, after saturation (what the motor makes)
         self.friction_torque_nm = f[kernels.FRICTION]
+        self._net_torque_nm = f[kernels.NET_TORQUE]
         self._add_process_objects()
         self.counts_per_rad = f[kernels.COUNTS_PER_RAD]
         self.counts_per_rad[:] = self.scaling.counts_per_rad
@@ -346,7 +347,11 @@ class DriveEmulator:
         np.exp(self._exp, out=self._exp)
         np.sin(self._sin, out=self._sin)
         kernels.friction(self._f, motor)
-        plant.step(torque, self.friction_torque_nm)  # friction acts on the motor side (the joint, if rigid)
+        # Friction acts on the motor side: the joint's, if rigid (the net torque), else the rotor's.
+        if plant.joints is None:
+            plant.step_rigid(self._net_torque_nm)
+        else:
+            plant.step(torque, self.friction_torque_nm)
         self.cycle += 1
         self.time_s = self.cycle * self.period_s
 

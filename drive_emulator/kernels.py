@@ -38,7 +38,8 @@ EXP = 24  # −b·b with b = q̇/v_stiction, then exp of it (in place)
 SIN = 25  # k·q + φ, then sin of it (in place)
 NOISE = 26  # 3 rows: standard normal draws, one row per noisy measurement
 OVERSPEED = 29  # 1.0 where |q̇_motor| > the overspeed limit
-ROWS = 30
+NET_TORQUE = 30  # motor torque − friction: a rigid joint's torque (plant.py takes it as it is)
+ROWS = 31
 
 # -- rows of the emulator's int32 buffer (DriveEmulator._i) -----------------------------------------
 LIMIT_PERMILLE = 0  # 0x6072 per drive
@@ -102,7 +103,8 @@ def command(rx, ints, head, f, motor):
 @_kernel(void(float64[:, ::1], float64[:, ::1]))
 def friction(f, motor):
     """friction = (fv1·q̇ + fv2·s·q̇·q̇ + fc·s + fo + (stiction·exp(−b·b) + μ·|τ_motor|)·s
-    + ripple·sin(k·q + φ)) · released, summed left to right; TANH, EXP, SIN hold the numpy values."""
+    + ripple·sin(k·q + φ)) · released, summed left to right; TANH, EXP, SIN hold the numpy values.
+    Also the net torque, motor torque − friction."""
     for j in range(f.shape[1]):
         qd = motor[1, j]
         s = f[TANH, j]
@@ -114,6 +116,7 @@ def friction(f, motor):
         total = total + load * s
         total = total + f[SIN, j] * f[RIPPLE_NM, j]
         f[FRICTION, j] = total * f[RELEASED, j]  # a braked joint does not slide
+        f[NET_TORQUE, j] = f[MOTOR_TORQUE, j] - f[FRICTION, j]
 
 
 @_kernel(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], int64))
@@ -149,11 +152,12 @@ def sample(tx, f, motor, torque_actual_nm, flags):
     return over
 
 
-@_kernel(void(float64[:, ::1], float64[::1], boolean))
-def rigid_torque(buf, qdd, armature):
-    """PyBullet's torque: τ − Ia∘q̈ (if `armature`), 0 on a braked joint (its brake motor holds it)."""
+@_kernel(void(float64[:, ::1], float64[::1], float64[::1], boolean))
+def rigid_torque(buf, net, qdd, armature):
+    """PyBullet's torque into the TAU row: τ − Ia∘q̈ (if `armature`) from the net torque τ, 0 on a
+    braked joint (its brake motor holds it)."""
     for j in range(buf.shape[1]):
-        tau = buf[TAU, j]
+        tau = net[j]
         if armature:
             tau = tau - buf[ARMATURE, j] * qdd[j]
         if buf[BRAKED, j] != 0.0:

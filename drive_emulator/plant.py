@@ -359,11 +359,24 @@ class Plant:
             tau[:] = joint_torque_nm
         else:
             np.subtract(joint_torque_nm, friction_nm, out=tau)
+        self.step_rigid(tau)
+
+    def step_rigid(self, net_torque_nm: np.ndarray) -> None:
+        """Advance one period of a rigid plant with this net joint torque, a contiguous float64
+        array taken as it is (the emulator's own row; step() makes one of anything else)."""
         # τ − Ia∘q̈ with q̈ = ABA_Ia(q, q̇, τ) (module docstring); 0 on braked joints
-        qdd = pin.aba(self.model, self.data, self._q, self._qd, tau) if self._has_armature else self._no_qdd
-        kernels.rigid_torque(self._rigid, qdd, self._has_armature)
+        qdd = (
+            pin.aba(self.model, self.data, self._q, self._qd, net_torque_nm)
+            if self._has_armature
+            else self._no_qdd
+        )
+        kernels.rigid_torque(self._rigid, net_torque_nm, qdd, self._has_armature)
         p.setJointMotorControlArray(
-            self.body, self.joint_indices, p.TORQUE_CONTROL, forces=tau.tolist(), physicsClientId=self.client
+            self.body,
+            self.joint_indices,
+            p.TORQUE_CONTROL,
+            forces=self._tau.tolist(),
+            physicsClientId=self.client,
         )
         p.stepSimulation(physicsClientId=self.client)
         self.read_state()
