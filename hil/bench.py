@@ -439,14 +439,15 @@ def lockstep_speed(
         with session:
             if isinstance(session, InProcessSession):  # time every plant step of the run (~0.2 µs added)
                 plant = session.emulator.plant
-                plant_step, clock = plant.step, time.perf_counter_ns
+                name = "step_rigid" if plant.joints is None else "step"  # what the emulator calls
+                plant_step, clock = getattr(plant, name), time.perf_counter_ns
 
                 def timed_step(*args, _step=plant_step, _clock=clock, _out=plant_ns.append):
                     t0 = _clock()
                     _step(*args)
                     _out(_clock() - t0)
 
-                vars(plant)["step"] = timed_step  # an instance attribute shadows Plant.step, this run only
+                vars(plant)[name] = timed_step  # an instance attribute shadows the method, this run only
             with CycleLogWriter(
                 path,
                 session.n,
