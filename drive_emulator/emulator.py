@@ -129,6 +129,11 @@ class DriveEmulator:
         self.motor_torque_nm = f[kernels.MOTOR_TORQUE]  # joint side, after saturation (what the motor makes)
         self.friction_torque_nm = f[kernels.FRICTION]
         self._net_torque_nm = f[kernels.NET_TORQUE]
+        # What the drives sense, views of the plant's buffers for its life: rows q, q̇ as the drive's
+        # own (motor) encoder sees them (the link's, if rigid), and the torque it believes it makes.
+        self._rigid_plant = self.plant.joints is None
+        self._motor = self.plant.motor_state
+        self._torque_actual_nm = self.plant.torque_actual_nm(self.motor_torque_nm)
         self._add_process_objects()
         self.counts_per_rad = f[kernels.COUNTS_PER_RAD]
         self.counts_per_rad[:] = self.scaling.counts_per_rad
@@ -320,9 +325,7 @@ class DriveEmulator:
             self._run_state_machines()
         # Transport delay (the command received now acts `delay` cycles later), saturation at 0x6072,
         # enable; and the arguments of the friction's transcendentals (kernels.command).
-        plant = self.plant
-        # rows q, q̇ as the drive's own (motor) encoder sees them; the link's if rigid
-        motor = plant.motor_state
+        plant, motor = self.plant, self._motor
         head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
         if head < 0:
             self._run_state_machines()
@@ -348,7 +351,7 @@ class DriveEmulator:
         np.sin(self._sin, out=self._sin)
         kernels.friction(self._f, motor)
         # Friction acts on the motor side: the joint's, if rigid (the net torque), else the rotor's.
-        if plant.joints is None:
+        if self._rigid_plant:
             plant.step_rigid(self._net_torque_nm)
         else:
             plant.step(torque, self.friction_torque_nm)
@@ -373,11 +376,9 @@ class DriveEmulator:
     def _sample(self, overspeed_check: bool = False) -> None:
         """Position, velocity and torque actual into the TxPDO (kernels.sample); after a step, the
         drives whose motor turns faster than their overspeed limit fault."""
-        plant = self.plant
         if self._noise is not None:
             self.rng.standard_normal(out=self._noise)
-        torque_actual = plant.torque_actual_nm(self.motor_torque_nm)
-        over = kernels.sample(self.tx, self._f, plant.motor_state, torque_actual, self._sample_flags)
+        over = kernels.sample(self.tx, self._f, self._motor, self._torque_actual_nm, self._sample_flags)
         if over and overspeed_check:
             self._overspeed_faults()
 
