@@ -49,6 +49,11 @@ from transport import cia402, pdo
 from transport.scaling import DriveScaling
 
 INT32_MODULUS = 2**32
+# The kernels of a step, on the emulator's own buffers (types fixed for their life): without the
+# dispatcher's type resolution (kernels.unchecked), 0.7 µs a step less.
+_command, _enqueue, _friction, _sample = map(
+    kernels.unchecked, (kernels.command, kernels.enqueue, kernels.friction, kernels.sample)
+)
 ADDITIONAL_POSITION_ACTUAL = 0x60E4  # CiA 402: additional position actual value (here the link encoder)
 
 
@@ -284,7 +289,7 @@ class DriveEmulator:
         ahead = self._ahead
         if ahead is None:
             return False
-        if not kernels.enqueue(self.rx, self._i, kernels.DELAY_LINE + ahead[0]):  # the step's entry
+        if not _enqueue(self.rx, self._i, kernels.DELAY_LINE + ahead[0]):  # the step's entry
             self.undo_step_ahead()
             return False
         self._ahead = None
@@ -326,10 +331,10 @@ class DriveEmulator:
         # Transport delay (the command received now acts `delay` cycles later), saturation at 0x6072,
         # enable; and the arguments of the friction's transcendentals (kernels.command).
         plant, motor = self.plant, self._motor
-        head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
+        head = _command(self.rx, self._i, self._delay_head, self._f, motor)
         if head < 0:
             self._run_state_machines()
-            head = kernels.command(self.rx, self._i, self._delay_head, self._f, motor)
+            head = _command(self.rx, self._i, self._delay_head, self._f, motor)
         self._delay_head = head
         torque = self.motor_torque_nm
         if self._any_stopping:
@@ -349,7 +354,7 @@ class DriveEmulator:
         np.tanh(self._tanh_arg, out=self._tanh)
         np.exp(self._exp, out=self._exp)
         np.sin(self._sin, out=self._sin)
-        kernels.friction(self._f, motor)
+        _friction(self._f, motor)
         # Friction acts on the motor side: the joint's, if rigid (the net torque), else the rotor's.
         if self._rigid_plant:
             plant.step_rigid(self._net_torque_nm)
@@ -378,7 +383,7 @@ class DriveEmulator:
         drives whose motor turns faster than their overspeed limit fault."""
         if self._noise is not None:
             self.rng.standard_normal(out=self._noise)
-        over = kernels.sample(self.tx, self._f, self._motor, self._torque_actual_nm, self._sample_flags)
+        over = _sample(self.tx, self._f, self._motor, self._torque_actual_nm, self._sample_flags)
         if over and overspeed_check:
             self._overspeed_faults()
 

@@ -62,6 +62,13 @@ def _kernel(signature):
     return numba.njit(signature, cache=True, nogil=True, fastmath=False)
 
 
+def unchecked(kernel):
+    """A kernel's compiled function for its one signature, called without the dispatcher's type
+    resolution (0.1-0.25 µs less a call, most for the structured PDO images). It does not check
+    its arguments' types: only for buffers whose types are fixed for their life, as the emulator's."""
+    return kernel.overloads[kernel.signatures[0]].entry_point
+
+
 @_kernel(boolean(_RX, int32[:, ::1], int64))
 def enqueue(rx, ints, row):
     """The outputs' target + offset (per mille) into the delay line's entry `row`, if their

@@ -143,6 +143,9 @@ class ShmServer(EmulatorService):
         self._tx_slot: np.ndarray = np.frombuffer(base, pdo.TXPDO, self.n, REP_OFFSET)
         self._tx_bytes = self._tx_slot.view(np.uint8).data
         self._rx = np.zeros(self.n, dtype=pdo.RXPDO)  # the outputs, copied out of the request slot
+        # ... as bytes: a structured np.copyto of six records costs 1.2 µs, a byte copy 0.06 µs
+        self._rx_bytes = self._rx.view(np.uint8).data
+        self._rx_slot_bytes = self._rx_slot.view(np.uint8).data
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
         # a reply an injected delay holds: (due, monotonic s; seq, kind, payload, working counter)
@@ -200,7 +203,7 @@ class ShmServer(EmulatorService):
             cycle = words[W_REQ_CYCLE_LO] | words[W_REQ_CYCLE_HI] << 32
             request = None
             if kind == KIND_PDO and length == self._rx_slot.nbytes:
-                np.copyto(self._rx, self._rx_slot)
+                self._rx_bytes[:] = self._rx_slot_bytes
             elif kind == KIND_MESSAGE and length <= SLOT_BYTES:
                 request = bytes(self.segment.bytes[REQ_OFFSET : REQ_OFFSET + length])
             else:
