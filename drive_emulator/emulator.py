@@ -49,6 +49,7 @@ from transport import cia402, pdo
 from transport.scaling import DriveScaling
 
 INT32_MODULUS = 2**32
+NOISE_BLOCK_SAMPLES = 32  # measurement noise drawn for this many samples at a time (a 10 µs draw)
 # The kernels of a step, on the emulator's own buffers (types fixed for their life): without the
 # dispatcher's type resolution (kernels.unchecked), 0.7 µs a step less.
 _command, _enqueue, _friction, _sample = map(
@@ -173,9 +174,10 @@ class DriveEmulator:
         self._rx_mode = self.rx["mode"]
         self._tanh_arg, self._tanh = f[kernels.TANH_ARG], f[kernels.TANH]
         self._exp, self._sin = f[kernels.EXP], f[kernels.SIN]
-        # Measurement noise drawn in one call: the generator's stream is the same as three calls
-        # normal(0, std, n) in the order position, velocity, torque (each is 0 + std·z). The draws
-        # fill one NOISE row per noisy measurement; `sample` adds std·z to each.
+        # Measurement noise: the generator's stream as three calls normal(0, std, n) a sample, in
+        # the order position, velocity, torque (each is 0 + std·z), drawn NOISE_BLOCK_SAMPLES
+        # samples at a time (the same numbers: a generator fills an array in order; one call a
+        # sample cost 0.65 µs, a block 0.25 µs a sample); `sample` adds std·z to each.
         noise = self.noise
         n = self.n_drives
         stds = []
@@ -189,10 +191,11 @@ class DriveEmulator:
         if noise.torque_permille_std:
             stds.append(np.full(n, float(noise.torque_permille_std)))
             self._sample_flags |= kernels.NOISE_TORQUE
-        self._noise = None
         if stds:
             f[kernels.NOISE_STD : kernels.NOISE_STD + len(stds)] = stds
-            self._noise = f[kernels.NOISE : kernels.NOISE + len(stds)].reshape(-1)  # a view (contiguous)
+        self._noise = np.zeros((NOISE_BLOCK_SAMPLES if stds else 1, len(stds) * n))
+        self._noise_row = len(self._noise)  # the row the next sample takes; drawn when all are taken
+        self._noisy = bool(stds)
 
     # -- object dictionary -----------------------------------------------------------------------
     def object_dictionary(self, drive: int) -> ObjectDictionary:
@@ -381,9 +384,16 @@ class DriveEmulator:
     def _sample(self, overspeed_check: bool = False) -> None:
         """Position, velocity and torque actual into the TxPDO (kernels.sample); after a step, the
         drives whose motor turns faster than their overspeed limit fault."""
-        if self._noise is not None:
-            self.rng.standard_normal(out=self._noise)
-        over = _sample(self.tx, self._f, self._motor, self._torque_actual_nm, self._sample_flags)
+        row = 0
+        if self._noisy:
+            row = self._noise_row
+            if row == NOISE_BLOCK_SAMPLES:
+                self.rng.standard_normal(out=self._noise)
+                row = 0
+            self._noise_row = row + 1
+        over = _sample(
+            self.tx, self._f, self._motor, self._torque_actual_nm, self._noise, row, self._sample_flags
+        )
         if over and overspeed_check:
             self._overspeed_faults()
 

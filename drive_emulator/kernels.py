@@ -36,7 +36,6 @@ FRICTION = 21
 TANH_ARG, TANH = 22, 23  # q̇/v_stribeck → s = tanh(q̇/v_stribeck)
 EXP = 24  # −b·b with b = q̇/v_stiction, then exp of it (in place)
 SIN = 25  # k·q + φ, then sin of it (in place)
-NOISE = 26  # 3 rows: standard normal draws, one row per noisy measurement
 OVERSPEED = 29  # 1.0 where |q̇_motor| > the overspeed limit
 NET_TORQUE = 30  # motor torque − friction: a rigid joint's torque (plant.py takes it as it is)
 ROWS = 31
@@ -126,28 +125,31 @@ def friction(f, motor):
         f[NET_TORQUE, j] = f[MOTOR_TORQUE, j] - f[FRICTION, j]
 
 
-@_kernel(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], int64))
-def sample(tx, f, motor, torque_actual_nm, flags):
+@_kernel(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], float64[:, ::1], int64, int64))
+def sample(tx, f, motor, torque_actual_nm, noise, noise_row, flags):
     """Position, velocity and torque actual into the TxPDO: counts = q·cpr (+ glitch), velocity =
     q̇·cpr, torque = τ_actual / (N·m/‰), each + std·z where noisy, rounded half to even; position
-    wraps as a 32-bit counter, velocity and torque saturate at their types' ranges. Also the drive's
-    overspeed monitor: marks the OVERSPEED row, returns how many drives are over their limit."""
+    wraps as a 32-bit counter, velocity and torque saturate at their types' ranges. The draws z are
+    row ``noise_row`` of ``noise``: n per noisy measurement, in the order position, velocity,
+    torque. Also the drive's overspeed monitor: marks the OVERSPEED row, returns how many drives
+    are over their limit."""
     over = 0
-    for j in range(f.shape[1]):
+    n = f.shape[1]
+    for j in range(n):
         position = motor[0, j] * f[COUNTS_PER_RAD, j]
         if flags & ENCODER_GLITCH:
             position = position + f[ENCODER_OFFSET, j]
         velocity = motor[1, j] * f[COUNTS_PER_RAD, j]
         torque = torque_actual_nm[j] / f[NM_PER_PERMILLE, j]
-        row = NOISE  # the draws fill one row per noisy measurement, in this order
+        r = 0  # the noisy measurements so far: their draws and stds come in this order
         if flags & NOISE_POSITION:
-            position = position + f[row, j] * f[row - NOISE + NOISE_STD, j]
-            row += 1
+            position = position + noise[noise_row, r * n + j] * f[NOISE_STD + r, j]
+            r += 1
         if flags & NOISE_VELOCITY:
-            velocity = velocity + f[row, j] * f[row - NOISE + NOISE_STD, j]
-            row += 1
+            velocity = velocity + noise[noise_row, r * n + j] * f[NOISE_STD + r, j]
+            r += 1
         if flags & NOISE_TORQUE:
-            torque = torque + f[row, j] * f[row - NOISE + NOISE_STD, j]
+            torque = torque + noise[noise_row, r * n + j] * f[NOISE_STD + r, j]
         tx[j].position = np.int32(np.int64(np.rint(position)))  # int64 → int32 keeps the low 32 bits
         velocity = np.minimum(np.maximum(np.rint(velocity), -2147483648.0), 2147483647.0)
         tx[j].velocity = np.int32(velocity)
