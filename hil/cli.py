@@ -727,7 +727,8 @@ def build_parser() -> argparse.ArgumentParser:
         "run",
         help="run one controller along the scenario's trajectory against emulated drives",
         description="Start an emulator process, enable the drives (CiA-402), run one law along the "
-        "reference in lockstep over ZeroMQ, log every cycle, print per-joint tracking errors.",
+        "reference (in lockstep unless --clock realtime) over the scenario's link (shared memory on "
+        "Linux x86-64 unless [transport] says otherwise), log every cycle, print per-joint tracking errors.",
         epilog="exit codes: 0 finished, 1 another error, 2 bad command line or configuration, "
         "3 a drive faulted or refused, or a following error, 4 the bus or the emulator was lost, 5 real time: the machine "
         "did not hold the cycle ([cycle].max_skipped_fraction), 130 interrupted (drives stopped, "
