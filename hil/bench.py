@@ -57,6 +57,7 @@ from hil.cyclelog import CycleLogWriter, read_cycle_log
 from hil.cyclic import track
 from hil.runner import CyclicBringUp, DriveSession, load_model, scenario_law
 from hil.stats import timing_summary
+from hilbase.rt import helper_env
 from transport import al, pdo
 
 CYCLICTEST = "cyclictest"
@@ -384,6 +385,7 @@ def _live_feed_and_client(log_path: Path, seconds: float):
         [sys.executable, "-m", "hil.live", "watch", listen, "--seconds", repr(seconds + 60.0)],
         stdout=subprocess.PIPE,
         text=True,
+        env=helper_env(),
     )
     return server, client
 
@@ -567,7 +569,7 @@ def zmq_echo(n: int = 3000) -> dict:
 
     endpoint = f"ipc://{tempfile.gettempdir()}/hil-echo-{os.getpid()}.sock"
     server = subprocess.Popen(
-        [sys.executable, "-c", _ECHO_SERVER, endpoint], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _ECHO_SERVER, endpoint], stdout=subprocess.PIPE, text=True, env=helper_env()
     )
     assert server.stdout is not None  # stdout=PIPE
     try:
@@ -625,7 +627,10 @@ def shm_echo(n: int = 3000) -> dict:
     path = Path("/dev/shm") / f"hil-echo-{os.getpid()}"
     path.write_bytes(bytes(4096))
     server = subprocess.Popen(
-        [sys.executable, "-c", _SHM_ECHO_SERVER, str(path)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", _SHM_ECHO_SERVER, str(path)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=helper_env(),
     )
     assert server.stdout is not None  # stdout=PIPE
     try:

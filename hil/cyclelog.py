@@ -83,6 +83,7 @@ import msgpack
 import numpy as np
 
 from hilbase.errors import HilError
+from hilbase.rt import helper_env
 
 FORMAT = "hil-cyclelog"
 VERSION = 2  # 2: per-joint al_state, al_status_code; version 1 logs are read (see Reading)
@@ -508,6 +509,7 @@ class CycleLogWriter:
                 ],
                 stdin=subprocess.PIPE,
                 close_fds=True,
+                env=helper_env(),
             )
         except BaseException:
             self._ring.close(unlink=True)

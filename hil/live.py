@@ -32,6 +32,7 @@ import numpy as np
 from hil.cyclelog import FORMAT, _dtype_from_lists
 from hil.telemetry import DEFAULT_RATE_HZ, Telemetry
 from hilbase.errors import ConfigError
+from hilbase.rt import helper_env
 
 DEFAULT_LISTEN = "127.0.0.1:8765"
 POLL_S = 0.005
@@ -246,6 +247,7 @@ class LiveProcess:
             ],
             stdout=subprocess.PIPE,
             text=True,
+            env=helper_env(),
         )
         assert self.process.stdout is not None
         deadline = time.monotonic() + timeout_s

@@ -31,6 +31,7 @@ from hil.config import FaultOptions, Scenario, transport_kind
 from hil.cyclelog import CycleLogWriter
 from hil.cyclic import BusLost, stop_drives, track
 from hilbase.errors import ConfigError, HilError
+from hilbase.rt import helper_env
 from transport import cia402, pdo
 from transport.errors import LinkError, LinkLost, error_text
 from transport.scaling import DriveScaling
@@ -126,6 +127,7 @@ class EmulatorProcess:
             stderr=subprocess.STDOUT,
             text=True,
             preexec_fn=_die_with_parent,
+            env=helper_env(),
         )
         self.lines: list[str] = []  # what the emulator printed before it was ready
         deadline = time.monotonic() + 60.0

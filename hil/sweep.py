@@ -49,6 +49,7 @@ import numpy as np
 from hil.config import SECTIONS, Scenario, apply_overrides, load_scenario
 from hilbase.errors import ConfigError
 from hilbase.files import read_toml
+from hilbase.rt import helper_env
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PAYLOAD_PARAMS = ("payload_kg", "payload_com_x_m", "payload_com_y_m", "payload_com_z_m")
@@ -466,7 +467,9 @@ def execute(spec: RunSpec) -> dict[str, Any]:
         argv[1] = str(from_project(spec.scenario, root))
         log_path = spec.log_path or str(Path(tmp) / "run.cyclelog")
         argv += ["--log", log_path, "--json"]
-        env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
+        env = helper_env(
+            dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]))
+        )
         process = subprocess.Popen(
             [sys.executable, "-m", "hil.cli", *argv],
             cwd=root,

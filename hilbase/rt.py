@@ -364,6 +364,21 @@ class RealtimeProcess:
         # without a frame for 30-56 ms on the wire (their watchdog is 100 ms).
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def helper_env(base: dict | None = None) -> dict:
+    """The environment for a Python process hil starts (the emulator, the cycle-log writer, a sweep
+    case): one BLAS thread unless the user chose otherwise. numpy's OpenBLAS otherwise starts a
+    thread per CPU at import, and they spin some 50 ms (measured): a writer started just before a
+    lockstep run took a CPU from the two processes that spin for each other, and the run's first
+    500 cycles cost three times as much. hil's arithmetic is six joints wide; BLAS threads never pay."""
+    env = dict(os.environ if base is None else base)
+    for name in BLAS_THREAD_VARIABLES:
+        env.setdefault(name, "1")
+    return env
+
+
 def stop_on_signals(stop) -> None:
     """Call stop() on SIGINT and SIGTERM, so a serving loop can finish its cycle and exit cleanly."""
     import signal

@@ -298,3 +298,18 @@ def test_hil_run_clock_realtime_fills_every_timing_field(tmp_path):
         f"p50/p99/max {np.percentile(cyc, 50):.0f}/{np.percentile(cyc, 99):.0f}/{cyc.max():.0f} µs, "
         f"overruns {int(log['overrun'].sum())}, skipped {int(log['skipped'].sum())}"
     )
+
+
+def test_the_processes_hil_starts_run_one_blas_thread(tmp_path, monkeypatch):
+    """The cycle-log writer (started just before a run's loop) gets one BLAS thread, so numpy's
+    OpenBLAS does not start a thread per CPU that spins through the loop's first cycles; a
+    user's own choice stands."""
+    from hilbase.rt import helper_env
+
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    with CycleLogWriter(tmp_path / "a.cyclelog", 2) as writer:
+        environ = Path(f"/proc/{writer.writer_pid}/environ").read_bytes().split(b"\0")
+        threads = len(os.listdir(f"/proc/{writer.writer_pid}/task"))
+    assert b"OPENBLAS_NUM_THREADS=1" in environ
+    assert threads == 1  # numpy imported, no BLAS pool
+    assert helper_env({"OPENBLAS_NUM_THREADS": "4"})["OPENBLAS_NUM_THREADS"] == "4"
