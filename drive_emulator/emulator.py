@@ -128,6 +128,10 @@ class DriveEmulator:
         self.rx = pdo.rx_image(n)  # last outputs received
         self._rx_bytes = self.rx.view(np.uint8).data
         self.tx = pdo.tx_image(n)
+        self._tx_bytes = self.tx.view(np.uint8).data
+        self._tx_ahead = pdo.tx_image(n)  # the inputs of a step made ahead (step_ahead)
+        self._tx_ahead_bytes = self._tx_ahead.view(np.uint8).data
+        self._ahead_over = 0
         # Outputs arrive as the drive sees them; `delay` extra cycles pass before they act.
         delay = config.transport_delay_cycles
         self._i = np.zeros((kernels.DELAY_LINE + delay + 1, n), dtype=np.int32)  # 0x6072, delay line
@@ -151,8 +155,8 @@ class DriveEmulator:
         self._i[kernels.APPLIED_CONTROLWORD] = -1  # no controlword yet: the first step runs the machines
         self._delay_cycles = delay
         # a step made ahead of its outputs (step_ahead): the delay line's head and the cycle before
-        # it, and its undo (the buffers as they were)
-        self._ahead: tuple[int, int] | None = None
+        # it, the noise row its sample took, and its undo (the buffers as they were)
+        self._ahead: tuple[int, int, int] | None = None
         self._saved_f, self._saved_i = np.zeros_like(self._f), np.zeros_like(self._i)
         self.steps_ahead_kept = 0
         self.steps_ahead_undone = 0
@@ -267,28 +271,31 @@ class DriveEmulator:
     # -- a lockstep step made ahead of its outputs ---------------------------------------------------
     # A torque acts `delay` cycles after it is received, so with a delay of one or more, the next
     # period's physics does not depend on the next outputs' torque, only on their controlword and
-    # mode. A lockstep server can make the next period's step while the master computes
-    # (step_ahead), and keep it when the outputs come with the same controlword and mode
-    # (keep_step_ahead: their torque goes into the delay line, the inputs are sampled); else, or
-    # before anything else is asked of the drives, the step is undone (undo_step_ahead) and made as
-    # usual. The inputs and the plant are bit for bit those of the ordinary step (tests/test_emulator.py).
+    # mode. A lockstep server can make the next period's step and its sampling while the master
+    # computes (step_ahead), and keep them when the outputs come with the same controlword and mode
+    # (keep_step_ahead: their torque goes into the delay line, the inputs sampled ahead become the
+    # inputs); else, or before anything else is asked of the drives, the step is undone
+    # (undo_step_ahead) and made as usual. The inputs and the plant are bit for bit those of the
+    # ordinary step (tests/test_emulator.py).
     def step_ahead(self) -> bool:
-        """Make the next period's step (not its sampling) with the last outputs' controlword and
-        mode; False (nothing done) when no step can be made ahead: no transport delay, or a drive
-        in a timed transition."""
+        """Make the next period's step, and sample it aside, with the last outputs' controlword
+        and mode; False (nothing done) when no step can be made ahead: no transport delay, or a
+        drive in a timed transition."""
         if self._ahead is not None or self._delay_cycles < 1 or self._busy or self._any_stopping:
             return False
-        self._ahead = (self._delay_head, self.cycle)
+        head, cycle = self._delay_head, self.cycle
         self.plant.save()
         np.copyto(self._saved_f, self._f)
         np.copyto(self._saved_i, self._i)
         self._advance()
+        self._tx_ahead_bytes[:] = self._tx_bytes  # the statuswords as they are; the samples below
+        self._ahead_over = self._sample(tx=self._tx_ahead)
+        self._ahead = (head, cycle, self._noise_row - 1)  # and the noise row that sample took
         return True
 
     def keep_step_ahead(self) -> bool:
         """The outputs now set (set_outputs) take the step made ahead if they command what it
-        assumed: True, the step is theirs and the inputs are sampled. Else it is undone (False):
-        call step()."""
+        assumed: True, the step and its inputs are theirs. Else it is undone (False): call step()."""
         ahead = self._ahead
         if ahead is None:
             return False
@@ -297,7 +304,9 @@ class DriveEmulator:
             return False
         self._ahead = None
         self.steps_ahead_kept += 1
-        self._sample(overspeed_check=True)
+        self._tx_bytes[:] = self._tx_ahead_bytes
+        if self._ahead_over:
+            self._overspeed_faults()
         return True
 
     def undo_step_ahead(self) -> None:
@@ -307,7 +316,9 @@ class DriveEmulator:
             return
         self._ahead = None
         self.steps_ahead_undone += 1
-        self._delay_head, self.cycle = ahead
+        self._delay_head, self.cycle, noise_row = ahead
+        if self._noisy:  # the next sample takes the draws the one made ahead took
+            self._noise_row = noise_row
         self.time_s = self.cycle * self.period_s
         self.plant.restore()
         np.copyto(self._f, self._saved_f)
@@ -381,9 +392,10 @@ class DriveEmulator:
         self.tx["mode_display"] = [d.mode_display for d in drives]
         self.tx["error_code"] = [d.error_code for d in drives]
 
-    def _sample(self, overspeed_check: bool = False) -> None:
-        """Position, velocity and torque actual into the TxPDO (kernels.sample); after a step, the
-        drives whose motor turns faster than their overspeed limit fault."""
+    def _sample(self, overspeed_check: bool = False, tx: np.ndarray | None = None) -> int:
+        """Position, velocity and torque actual into the TxPDO (kernels.sample; or into ``tx``);
+        after a step, the drives whose motor turns faster than their overspeed limit fault.
+        Returns how many do."""
         row = 0
         if self._noisy:
             row = self._noise_row
@@ -392,10 +404,17 @@ class DriveEmulator:
                 row = 0
             self._noise_row = row + 1
         over = _sample(
-            self.tx, self._f, self._motor, self._torque_actual_nm, self._noise, row, self._sample_flags
+            self.tx if tx is None else tx,
+            self._f,
+            self._motor,
+            self._torque_actual_nm,
+            self._noise,
+            row,
+            self._sample_flags,
         )
         if over and overspeed_check:
             self._overspeed_faults()
+        return over
 
     def _overspeed_faults(self) -> None:
         for j in np.flatnonzero(self._f[kernels.OVERSPEED]):

@@ -9,6 +9,7 @@ import pytest
 
 from drive_emulator.config import load_emulator_config
 from drive_emulator.drive import ERROR_COMMUNICATION
+from drive_emulator.emulator import NOISE_BLOCK_SAMPLES
 from hilbase.urdf import build_pinocchio_model
 from transport import cia402, pdo
 
@@ -263,7 +264,9 @@ def test_a_step_made_ahead_is_the_step_made_after(
                 tx = pdo.copy_image(emulator.tx)
                 digest.append(tx.tobytes() + emulator.plant.motor_state.tobytes())
                 emulator.step_ahead()
-                if k % 97 == 50:  # an SDO read between two cycles sees the drives as the reply left them
+                # an SDO read between two cycles sees the drives as the reply left them; from cycle
+                # 200 on, one after every cycle for more than the noise block (its refill undone too)
+                if k % 97 == 50 or 200 <= k < 200 + 2 * NOISE_BLOCK_SAMPLES:
                     assert emulator.object_dictionary(1).read(cia402.POSITION_ACTUAL, 0) == tx["position"][1]
             else:
                 tx = emulator.exchange(rx)
