@@ -25,9 +25,10 @@ How a step is computed: the arithmetic of steps 2-5 runs in a few compiled loops
 (kernels.py: command, friction, sample; the rigid plant's armature and brake torque in plant.py) on
 preallocated buffers, rows = quantities, columns = drives, instead of some forty numpy calls on
 6-element arrays. numpy still computes tanh, exp and sin between the kernels, and pinocchio, PyBullet
-and the noise generator are called as before, so the results are bit for bit those of the plain
-numpy expressions of the model (tests/test_emulator_kernels.py holds them). The Python loop over the
-drives' state machines runs only when a controlword or mode changed or a transition is timed.
+and the noise generator are called as before (the noise drawn for 32 samples at a time: the same
+numbers), so the results are bit for bit those of the plain numpy expressions of the model
+(tests/test_emulator_kernels.py holds them). The Python loop over the drives' state machines runs
+only when a controlword or mode changed (the command kernel says so) or a transition is timed.
 """
 
 from __future__ import annotations
