@@ -256,6 +256,7 @@ def cmd_run(args) -> int:
         live=args.live,
         live_rate_hz=args.live_rate,
         mcap_path=args.mcap,
+        spin_us=args.spin_us,
     )
     if args.json:
         print(
@@ -782,6 +783,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--ifname, to real drives or to `hil emulate --transport ethercat`",
     )
     run.add_argument("--ifname", help="network interface of the EtherCAT bus")
+    run.add_argument(
+        "--spin-us",
+        type=microseconds,
+        metavar="US",
+        help="shared memory: how long each side spins for the other's answer before sleeping in "
+        "futex (default: [transport].spin_us; unset: 500 in lockstep on two CPUs or more, else 0); "
+        "0 where several runs share the CPUs (hil sweep)",
+    )
     run.add_argument(
         "--endpoint",
         help="attach to a `hil emulate` already serving at this endpoint (ZeroMQ ipc:// or tcp://, or "

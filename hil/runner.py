@@ -477,6 +477,7 @@ class DriveSession(CyclicBringUp):
         endpoint: str | None = None,
         faults: list[str] | None = None,
         fault_log: Path | None = None,
+        spin_us: float | None = None,
     ):
         self.scenario = scenario
         self.clock = clock or scenario.cycle.clock
@@ -506,7 +507,8 @@ class DriveSession(CyclicBringUp):
             shm = self.transport == "shm"
             endpoint = endpoint or table.get("shm_endpoint" if shm else "endpoint")
             timeout_s = float(table.get("timeout_s", 2.0))
-            spin_us = float(table.get("spin_us", default_spin_us(self.clock))) if shm else None
+            if spin_us is None:
+                spin_us = float(table.get("spin_us", default_spin_us(self.clock)))
             if not endpoint:
                 self.emulator = EmulatorProcess(
                     scenario.emulator_path,
@@ -516,7 +518,7 @@ class DriveSession(CyclicBringUp):
                     clock=self.clock,
                     faults=inject,
                     transport=self.transport,
-                    spin_us=spin_us,
+                    spin_us=spin_us if shm else None,
                     fault_log=fault_log,
                     lockstep_answer=self.lockstep_answer,
                 )
@@ -524,9 +526,7 @@ class DriveSession(CyclicBringUp):
             else:
                 self.notes.append(f"attached to the emulator at {endpoint}: the payload is the one it has")
             if shm:  # the shared-memory link notices a dead emulator itself (pidfd)
-                self.link = ShmLink(
-                    endpoint, timeout_s, float(table.get("spin_us", default_spin_us(self.clock)))
-                )
+                self.link = ShmLink(endpoint, timeout_s, spin_us)
             else:
                 alive = self.emulator.alive if self.emulator is not None else None
                 self.link = ZmqLink(endpoint, timeout_s, peer_alive=alive)
@@ -610,11 +610,13 @@ def run_experiment(
     live: str | None = None,
     live_rate_hz: float | None = None,
     mcap_path: Path | None = None,
+    spin_us: float | None = None,
 ) -> RunResult:
     """One law along the reference on the scenario's drives; the cycle log at log_path.
 
     ``endpoint``: attach to a running emulator instead of starting one. ``faults``: the specs the
-    emulator injects (default the scenario's [faults].inject). ``live``: HOST:PORT of a Foxglove
+    emulator injects (default the scenario's [faults].inject). ``spin_us``: shared memory's spin
+    before futex (default [transport].spin_us, else default_spin_us). ``live``: HOST:PORT of a Foxglove
     WebSocket served while it runs (hil/live.py); ``mcap_path``: the log as MCAP when it ends,
     also after a fault (hil/mcap_export.py)."""
     if isinstance(payload_kg, bool) or not (
@@ -668,6 +670,7 @@ def run_experiment(
                 endpoint=endpoint,
                 faults=faults,
                 fault_log=fault_log_path(log_path),
+                spin_us=spin_us,
             )
             recovery = (
                 ResetAndResume(session, reference, trajectory) if scenario.faults.max_fault_resets else None

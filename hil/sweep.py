@@ -50,6 +50,7 @@ from hil.config import SECTIONS, Scenario, apply_overrides, load_scenario
 from hilbase.errors import ConfigError
 from hilbase.files import read_toml
 from hilbase.rt import helper_env
+from transport.shm_link import SHM_SUPPORTED
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 PAYLOAD_PARAMS = ("payload_kg", "payload_com_x_m", "payload_com_y_m", "payload_com_z_m")
@@ -368,7 +369,9 @@ class RunSpec:
         """`hil run` arguments (without the program name)."""
         args = ["run", self.scenario, "--controller", self.controller, "--payload", repr(self.payload_kg)]
         args += ["--payload-com", *[repr(v) for v in self.payload_com_m], "--clock", "lockstep"]
-        args += ["--transport", "zmq"]
+        # Shared memory where it runs, without spinning: the runs of a sweep share the CPUs, and
+        # a futex hand-off costs less than ZeroMQ's (its I/O threads wake on both sides).
+        args += ["--transport", "shm", "--spin-us", "0"] if SHM_SUPPORTED else ["--transport", "zmq"]
         if self.model:
             args += ["--model", self.model]
         for assignment in self.sets:

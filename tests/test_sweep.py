@@ -32,6 +32,7 @@ from hil.sweep import (
     table_schema,
     write_table,
 )
+from transport.shm_link import SHM_SUPPORTED
 
 DEFAULT = PROJECT_ROOT / "configs" / "default.toml"
 SHORT = {  # a 2 s lap once: about 4 s of cycles per run
@@ -79,6 +80,9 @@ def test_grid_range_and_random_axes(tmp_path):
     specs = run_specs(sweep)
     assert len(specs) == 2 * len(points) and len({s.input_hash for s in specs}) == len(specs)
     assert "--set" in specs[0].argv(None) and "trajectory.laps=1" in specs[0].argv(None)
+    # runs that share the CPUs: shared memory without the spin (ZeroMQ where it cannot run)
+    link = ["--transport", "shm", "--spin-us", "0"] if SHM_SUPPORTED else ["--transport", "zmq"]
+    assert " ".join(link) in " ".join(specs[0].argv(None))
     assert len(run_specs(sweep, limit=5)) == 10
 
 
