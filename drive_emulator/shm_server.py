@@ -123,12 +123,9 @@ class ShmServer(EmulatorService):
         super().__init__(emulator, clock, faults, lockstep_answer)
         if not spin_us >= 0:
             raise ValueError(f"spin_us must be >= 0, got {spin_us}")
-        # Lockstep, after_step, spinning for the next request: the next step is made while the master
-        # computes, and kept when its outputs come (DriveEmulator.step_ahead). Not with injected
-        # faults, whose schedule acts on the drives between the outputs and the step.
-        self.steps_ahead = (
-            clock == "lockstep" and lockstep_answer == "after_step" and spin_us > 0 and self.faults is None
-        )
+        # The step made ahead (EmulatorService) only while spinning for the next request: without the
+        # spin the runs share the CPUs (hil sweep), and a step ahead would overlap nothing.
+        self.steps_ahead = self.steps_ahead and spin_us > 0
         self.endpoint = endpoint
         self.spin_s = float(spin_us) * 1e-6
         self.segment, self.path = _create_segment(endpoint)

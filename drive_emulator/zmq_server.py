@@ -109,11 +109,13 @@ class EmulatorService:
         # plant steps once the reply is on its way (after_reply), beside the master's compute.
         self.lockstep_answer = lockstep_answer
         self.step_pending = False
-        # Lockstep, after_step: make the next step while the master computes (DriveEmulator.step_ahead);
-        # a server that waits for its next request by spinning turns it on (ShmServer)
-        self.steps_ahead = False
         self.n = emulator.n_drives
         self.faults = faults if faults else None
+        # Lockstep, after_step: make the next step while the master computes (DriveEmulator.step_ahead),
+        # kept when its outputs come. Not with injected faults, whose schedule acts on the drives
+        # between the outputs and the step (ShmServer: only while it spins for the next request).
+        self.steps_ahead = clock == "lockstep" and lockstep_answer == "after_step" and self.faults is None
+        self.step_ahead_due = False  # process data answered: after_reply makes the next step ahead
         self.last_cycle = -1
         self.first_cycle: int | None = None  # the session's first process-data cycle
         self.first_plant_cycle = 0  # the plant's cycle when the session's first process data came
@@ -276,17 +278,21 @@ class EmulatorService:
         if self.clock == "lockstep":
             if self.lockstep_answer == "before_step":
                 self.step_pending = True
-            elif not emulator.keep_step_ahead():
-                emulator.step()
+            else:
+                if not emulator.keep_step_ahead():
+                    emulator.step()
+                self.step_ahead_due = self.steps_ahead
         return emulator.tx, lost_op  # the emulator's own inputs: answer with them before its next step
 
     def after_reply(self) -> None:
-        """Once a lockstep reply is out: the step a before_step answer owes its outputs, or else
-        (steps_ahead) the next period's step, made ahead of the outputs it will be kept for."""
+        """Once a lockstep reply is out: the step a before_step answer owes its outputs, or else,
+        after process data (steps_ahead), the next period's step, made ahead of the outputs it will
+        be kept for (after other requests, a bring-up's SDOs, the next is seldom process data)."""
         if self.step_pending:
             self.step_pending = False
             self.emulator.step()
-        elif self.steps_ahead:
+        elif self.step_ahead_due:
+            self.step_ahead_due = False
             self.emulator.step_ahead()
 
     def short_working_counter(self, lost_op: list) -> tuple[int, list[list[int]]]:
@@ -447,6 +453,7 @@ class ZmqServer(EmulatorService):
             self.emulator.step()
 
     def close(self) -> None:
+        self.emulator.undo_step_ahead()  # the plant as the last reply left it (its cycle count too)
         self.socket.close(linger=0)
         if self.faults is not None:
             self.faults.close()

@@ -115,6 +115,8 @@ def test_shm_and_zmq_answer_alike(shm_emulator, tmp_path):
         assert shm.plant_cycle == 300
         stats = shm.emulator_request({"type": "stats"})  # the server made its steps ahead (and undid it)
         assert stats["steps_ahead_kept"] > 250 and stats["steps_ahead_undone"] >= 3, stats
+        zmq_stats = zmq_link.emulator_request({"type": "stats"})  # the ZeroMQ server as well
+        assert zmq_stats["steps_ahead_kept"] > 250, zmq_stats
         shm.send(pdo.rx_image(N))  # the pipelined halves
         assert shm.receive().shape == (N,)
         assert shm.emulator_request({"type": "stats"})["plant_cycle"] == 301
