@@ -50,7 +50,7 @@ from transport import cia402, pdo
 from transport.scaling import DriveScaling
 
 INT32_MODULUS = 2**32
-NOISE_BLOCK_SAMPLES = 32  # measurement noise drawn for this many samples at a time (a 10 µs draw)
+NOISE_BLOCK_SAMPLES = 32  # measurement noise drawn for this many samples at a time (a 6 µs draw)
 # The kernels of a step, on the emulator's own buffers (types fixed for their life): without the
 # dispatcher's type resolution (kernels.unchecked), 0.7 µs a step less.
 _command, _enqueue, _friction, _sample = map(
@@ -182,7 +182,7 @@ class DriveEmulator:
         # Measurement noise: the generator's stream as three calls normal(0, std, n) a sample, in
         # the order position, velocity, torque (each is 0 + std·z), drawn NOISE_BLOCK_SAMPLES
         # samples at a time (the same numbers: a generator fills an array in order; one call a
-        # sample cost 0.65 µs, a block 0.25 µs a sample); `sample` adds std·z to each.
+        # sample cost 0.65-0.85 µs, a block 0.2 µs a sample); `sample` adds std·z to each.
         noise = self.noise
         n = self.n_drives
         stds = []

@@ -2,8 +2,10 @@
 
 Lockstep: each fresh "pdo" message advances the plant one period and is answered with the inputs
 sampled after it, or, lockstep_answer "before_step", with those sampled before it, the step running
-once the reply is sent (after_reply), beside the master's compute. A repeated cycle number is a
-retransmission and gets the same answer again without stepping (idempotent); an older one is
+once the reply is sent (after_reply), beside the master's compute; with after_step and no
+injected faults, the next step is made ahead once the reply is sent, and kept for the outputs
+that come if they command the same (DriveEmulator.step_ahead: the same answers). A repeated cycle
+number is a retransmission and gets the same answer again without stepping (idempotent); an older one is
 refused as stale, and one more than MAX_CYCLE_JUMP ahead as absurd (refused, not adopted: the next
 valid cycle is served as if it had not come).
 Real time: the plant steps on the server's own deadline clock (absolute deadlines, missed ticks
