@@ -159,46 +159,61 @@ def nominal_torque(m, a, n_hat, qd, inv_v, friction, tau):
 # A law's step after pinocchio's crba and rnea, in one compiled call each: its observer's update with
 # the command of step k − delay, this step's acceleration command a written over it, and
 # τ = M a + n̂ (one call, not two: a call's dispatch costs more than its arithmetic, and grows with
-# its number of array arguments). ``qd_n`` is the velocity n̂ is taken at (the friction's).
-_LAW = f"{_M}, {_V}, {_V}, float64, {_M}, {_V}"  # m, n_hat, qd_n, inv_v, friction, tau
+# its number of array arguments, about 60 ns each — hence one buffer per law).
+#
+# Rows of a law's buffer (laws.py: one (LAW_ROWS + delay, n) float64 array per law): its state,
+# its constants, then the ring of its last acceleration commands (``row`` = COMMANDS + k mod delay).
+D_HAT = 0  # d̂ [rad/s²] (IDC: 0)
+OBSERVER = 1  # 2 rows of state: STDO ŵ, –; NDO z, q̇_prev; IDC ∫e, –
+GAINS = 3  # 7 rows: the observer's (STDO_ROWS or NDO_ROWS) + the law's feedback (kq, kv or kp, kd); IDC (h, kp, ki, kd)
+FRICTION = 10  # 4 rows: the model's friction (fv1, fv2, fc, fo), taken when the law is made
+COMMANDS = 14  # the last `delay` acceleration commands a [rad/s²] (IDC: one row, its a)
+LAW_ROWS = COMMANDS
+_STEP = f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_M}, int64, {_M}, {_V}, float64, {_V})"
 
 
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M}, {_LAW})")
-def stdo_torque(q, qd, q_d, qd_d, qdd_d, command, w_hat, d_hat, gains, m, n_hat, qd_n, inv_v, friction, tau):
-    """PPC+STDO's step, in place: the observer's update (ŵ, d̂), the command, τ. ``gains`` rows
-    STDO_ROWS + (kq, kv)."""
+@_kernel(_STEP)
+def stdo_torque(q, qd, q_d, qd_d, qdd_d, law, row, m, n_hat, inv_v, tau):
+    """PPC+STDO's step (eq. 21), in place on ``law``: the observer's update (ŵ, d̂) with the command
+    in ``row``, the new command over it, τ = M a + n̂ with the friction at q̇_d into ``tau``."""
     for i in range(q.shape[0]):
-        w_hat[i], d_hat[i] = _stdo_joint(qd[i], command[i], w_hat[i], d_hat[i], gains[:, i])
-        command[i] = _feedback_joint(
-            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
+        law[OBSERVER, i], law[D_HAT, i] = _stdo_joint(
+            qd[i], law[row, i], law[OBSERVER, i], law[D_HAT, i], law[GAINS : GAINS + 5, i]
         )
-    _nominal_torque(m, command, n_hat, qd_n, inv_v, friction, tau)
+        law[row, i] = _feedback_joint(
+            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], law[D_HAT, i], law[GAINS + 5, i], law[GAINS + 6, i]
+        )
+    _nominal_torque(m, law[row], n_hat, qd_d, inv_v, law[FRICTION : FRICTION + 4], tau)
 
 
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M}, {_LAW})")
-def ndo_torque(
-    q, qd, q_d, qd_d, qdd_d, command, z, qd_prev, d_hat, gains, m, n_hat, qd_n, inv_v, friction, tau
-):
-    """IDC+NDO's step, in place: the NDO's update (z, q̇_prev, d̂), the command, τ. ``gains`` rows
-    NDO_ROWS + (kp, kd)."""
+@_kernel(_STEP)
+def ndo_torque(q, qd, q_d, qd_d, qdd_d, law, row, m, n_hat, inv_v, tau):
+    """IDC+NDO's step (eq. 23), in place on ``law``: the NDO's update (z, q̇_prev, d̂) with the
+    command in ``row``, the new command over it, τ with the friction at q̇ into ``tau``."""
     for i in range(q.shape[0]):
-        z[i], d_hat[i] = _ndo_joint(qd[i], command[i], z[i], qd_prev[i], gains[:, i])
-        qd_prev[i] = qd[i]
-        command[i] = _feedback_joint(
-            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], d_hat[i], gains[5, i], gains[6, i]
+        law[OBSERVER, i], law[D_HAT, i] = _ndo_joint(
+            qd[i], law[row, i], law[OBSERVER, i], law[OBSERVER + 1, i], law[GAINS : GAINS + 5, i]
         )
-    _nominal_torque(m, command, n_hat, qd_n, inv_v, friction, tau)
+        law[OBSERVER + 1, i] = qd[i]
+        law[row, i] = _feedback_joint(
+            q[i], qd[i], q_d[i], qd_d[i], qdd_d[i], law[D_HAT, i], law[GAINS + 5, i], law[GAINS + 6, i]
+        )
+    _nominal_torque(m, law[row], n_hat, qd, inv_v, law[FRICTION : FRICTION + 4], tau)
 
 
-@_kernel(f"void({_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_V}, {_M}, {_LAW})")
-def pid_torque(q, qd, q_d, qd_d, qdd_d, integral, a_out, gains, m, n_hat, qd_n, inv_v, friction, tau):
-    """IDC's step (eq. 22), in place: I += h e; a = ((kp e + ki I) + kd ė) + q̈_d; τ. ``gains`` rows
-    (h, kp, ki, kd)."""
+@_kernel(_STEP)
+def pid_torque(q, qd, q_d, qd_d, qdd_d, law, row, m, n_hat, inv_v, tau):
+    """IDC's step (eq. 22), in place on ``law``: I += h e; a = ((kp e + ki I) + kd ė) + q̈_d into
+    ``row``; τ with the friction at q̇ into ``tau``."""
     for i in range(q.shape[0]):
         e = q_d[i] - q[i]
-        integral[i] = gains[0, i] * e + integral[i]
-        a_out[i] = gains[1, i] * e + gains[2, i] * integral[i] + (qd_d[i] - qd[i]) * gains[3, i] + qdd_d[i]
-    _nominal_torque(m, a_out, n_hat, qd_n, inv_v, friction, tau)
+        law[OBSERVER, i] = law[GAINS, i] * e + law[OBSERVER, i]
+        law[row, i] = (
+            law[GAINS + 1, i] * e
+            + law[GAINS + 2, i] * law[OBSERVER, i]
+            + (qd_d[i] - qd[i]) * law[GAINS + 3, i]
+        ) + qdd_d[i]
+    _nominal_torque(m, law[row], n_hat, qd, inv_v, law[FRICTION : FRICTION + 4], tau)
 
 
 @_kernel(f"boolean({_M}, {_V}, {_V}, {_M}, {_V})")

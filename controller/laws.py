@@ -129,10 +129,14 @@ def _delay(value) -> int:
 
 # ---------------------------------------------------------------------------------- laws
 class _ObserverLaw:
-    """Bookkeeping shared by the observer-based laws: command history and warm-up."""
+    """Bookkeeping shared by the observer-based laws: command history and warm-up.
+
+    The law's state (d̂, the observer's, the commands) and its constants live in one buffer
+    (kernels.D_HAT ... kernels.COMMANDS), the one argument of its compiled step; ``observer`` is
+    the observer it runs (its gains; its update is the same arithmetic), whose ``d_hat`` and state
+    are rows of that buffer while the law steps it."""
 
     observer: SuperTwistingObserver | NonlinearDisturbanceObserver  # set by each subclass
-    _gains: np.ndarray  # the observer's constant rows + the law's (kq, kv), for its fused update
     nominal_at_desired: bool  # n̂ at (q_d, q̇_d) (PPC, eq. 21) or at the measured (q, q̇) (eq. 23)
 
     def __init__(self, model: RigidBodyModel, period_s: float, input_delay_steps: int) -> None:
@@ -140,20 +144,37 @@ class _ObserverLaw:
         self.n = model.n
         self.period_s = _positive_scalar("period_s", period_s)
         self.input_delay_steps = _delay(input_delay_steps)
-        self._hist = [np.zeros(self.n) for _ in range(self.input_delay_steps)]
+        self._law = _law_buffer(model, self.input_delay_steps)
+        self._inv_v = model.friction.inv_v  # the friction's, as its table, taken now
+        self._hist = list(self._law[kernels.COMMANDS :])  # rows: the last `delay` commands
         self._k = 0  # steps since reset
         self._last_m: np.ndarray | None = None
         self._last_n: np.ndarray | None = None
         self._cholesky = np.zeros((self.n, self.n))  # set_applied_torque's work space
 
+    def _bind(self, observer, feedback_gains, torque) -> None:
+        """Run ``observer`` on the buffer's rows, with the law's two feedback gain rows, in the
+        compiled step ``torque`` (kernels.stdo_torque, ndo_torque)."""
+        self.observer = observer
+        self._torque = torque
+        law = self._law
+        law[kernels.GAINS : kernels.GAINS + 5] = observer._gains
+        law[kernels.GAINS + 5 : kernels.GAINS + 7] = feedback_gains
+        self._kq, self._kv = law[kernels.GAINS + 5], law[kernels.GAINS + 6]
+        observer.d_hat = law[kernels.D_HAT]
+
+    def _reset_observer(self, qd: np.ndarray) -> None:
+        """The observer's reset(qd), in place on the buffer's rows."""
+        raise NotImplementedError
+
     @property
     def d_hat(self) -> np.ndarray:
         """Disturbance estimate d̂ [rad/s²] used in the last torque."""
-        return self.observer.d_hat
+        return self._law[kernels.D_HAT]
 
     def reset(self, q: np.ndarray, qd: np.ndarray) -> None:
         """Forget the observer state and the command history; the next step starts from (q, q̇)."""
-        self.observer.reset(qd)
+        self._reset_observer(qd)
         for a in self._hist:
             a.fill(0.0)
         self._k = 0
@@ -164,22 +185,19 @@ class _ObserverLaw:
         history), then τ = M(q) a + n̂ with n̂ at the measured or the desired state
         (``nominal_at_desired``): pinocchio's crba and rnea, then one compiled call."""
         k, delay = self._k, self.input_delay_steps
-        a = self._hist[k % delay]
         q_n, qd_n = (q_d, qd_d) if self.nominal_at_desired else (q, qd)
         self._k = k + 1
         if k < delay:  # no torque of ours has reached the plant yet: track the velocity, keep d̂ = 0
-            self.observer.reset(qd)
-            kernels.feedback_accel(
-                q, qd, q_d, qd_d, qdd_d, self.observer.d_hat, self._gains[-2], self._gains[-1], a
-            )
+            a = self._hist[k]
+            self._reset_observer(qd)
+            kernels.feedback_accel(q, qd, q_d, qd_d, qdd_d, self.d_hat, self._kq, self._kv, a)
             tau, self._last_m, self._last_n = self.model.computed_torque(q, a, q_n, qd_n)
             return tau
         model = self.model
         m, n_hat = model.mass_and_bias(q, q_n, qd_n)
         tau = np.empty(self.n)
-        self.observer.fused_torque(
-            q, qd, q_d, qd_d, qdd_d, a, self._gains, m, n_hat, qd_n, model.friction, tau
-        )
+        row = kernels.COMMANDS + k % delay  # the command of step k − delay, this one's after
+        self._torque(q, qd, q_d, qd_d, qdd_d, self._law, row, m, n_hat, self._inv_v, tau)
         self._last_m, self._last_n = m, n_hat
         return tau
 
@@ -192,6 +210,13 @@ class _ObserverLaw:
         tau_applied = np.ascontiguousarray(tau_applied, dtype=np.float64)
         if not kernels.solve_spd(self._last_m, tau_applied, self._last_n, self._cholesky, a):
             a[:] = np.linalg.solve(self._last_m, tau_applied - self._last_n)  # M not SPD: LU
+
+
+def _law_buffer(model: RigidBodyModel, command_rows: int) -> np.ndarray:
+    """A law's buffer (kernels.D_HAT ... COMMANDS): zero state, the model's friction, gains to set."""
+    law = np.zeros((kernels.LAW_ROWS + command_rows, model.n))
+    law[kernels.FRICTION : kernels.FRICTION + 4] = model.friction.table
+    return law
 
 
 class IdcPid:
@@ -211,28 +236,24 @@ class IdcPid:
         self.kp = _gain_vector("kp", kp, n)
         self.ki = _gain_vector("ki", ki, n)
         self.kd = _gain_vector("kd", kd, n)
-        self._integral = np.zeros(n)  # Σ h·e_k  [rad·s]
-        self.d_hat = np.zeros(n)
-        self._gains = np.stack([np.full(n, self.period_s), self.kp, self.ki, self.kd])  # kernels.pid_torque
-        self._a = np.empty(n)
+        self._law = _law_buffer(model, 1)  # ∫e in row OBSERVER, (h, kp, ki, kd) from GAINS, a
+        self._inv_v = model.friction.inv_v  # the friction's, as its table, taken now
+        self._law[kernels.GAINS : kernels.GAINS + 4] = (np.full(n, self.period_s), self.kp, self.ki, self.kd)
+        self.d_hat = self._law[kernels.D_HAT]  # 0: no observer
 
     @property
     def integral(self) -> np.ndarray:
         """∫e dt [rad·s]."""
-        return self._integral
+        return self._law[kernels.OBSERVER]
 
     def reset(self, q: np.ndarray, qd: np.ndarray) -> None:
-        self._integral = np.zeros(self.n)
+        self._law[kernels.OBSERVER] = 0.0
 
     def step(self, q, qd, q_d, qd_d, qdd_d) -> np.ndarray:
         model = self.model
         m, n_hat = model.mass_and_bias(q, q, qd)
         tau = np.empty(self.n)
-        friction = model.friction
-        kernels.pid_torque(
-            q, qd, q_d, qd_d, qdd_d, self._integral, self._a, self._gains,
-            m, n_hat, qd, friction.inv_v, friction.table, tau,
-        )  # fmt: skip
+        kernels.pid_torque(q, qd, q_d, qd_d, qdd_d, self._law, kernels.COMMANDS, m, n_hat, self._inv_v, tau)
         return tau
 
     def set_applied_torque(self, tau_applied: np.ndarray) -> None:
@@ -257,9 +278,18 @@ class IdcNdo(_ObserverLaw):
         n = self.n
         self.kp = _gain_vector("kp", kp, n)
         self.kd = _gain_vector("kd", kd, n)
-        self.observer = NonlinearDisturbanceObserver(n, self.period_s, _gain_vector("ld", ld, n))
-        self.ld = self.observer.ld
-        self._gains = np.vstack([self.observer._gains, self.kp, self.kd])
+        observer = NonlinearDisturbanceObserver(n, self.period_s, _gain_vector("ld", ld, n))
+        self.ld = observer.ld
+        self._bind(observer, (self.kp, self.kd), kernels.ndo_torque)
+        observer.z, observer._qd_prev = self._law[kernels.OBSERVER : kernels.OBSERVER + 2]
+
+    def _reset_observer(self, qd: np.ndarray) -> None:
+        """As NonlinearDisturbanceObserver.reset: d̂ = 0, q̇_prev = q̇, z = d̂ − Ld q̇_prev."""
+        law = self._law
+        d_hat, z, qd_prev = law[kernels.D_HAT], law[kernels.OBSERVER], law[kernels.OBSERVER + 1]
+        d_hat.fill(0.0)
+        qd_prev[:] = qd
+        np.subtract(d_hat, self.ld * qd_prev, out=z)
 
 
 class PpcStdo(_ObserverLaw):
@@ -289,9 +319,15 @@ class PpcStdo(_ObserverLaw):
         _check_tp("tp_s", self.tp_s, self.period_s)
         self.kq = self.k1 / self.tp_s**2  # s⁻²
         self.kv = self.k2 / self.tp_s  # s⁻¹
-        self.observer = SuperTwistingObserver(n, self.period_s, _gain_vector("lipschitz", lipschitz, n))
-        self.lipschitz = self.observer.lipschitz
-        self._gains = np.vstack([self.observer._gains, self.kq, self.kv])
+        observer = SuperTwistingObserver(n, self.period_s, _gain_vector("lipschitz", lipschitz, n))
+        self.lipschitz = observer.lipschitz
+        self._bind(observer, (self.kq, self.kv), kernels.stdo_torque)
+        observer.w_hat = self._law[kernels.OBSERVER]
+
+    def _reset_observer(self, qd: np.ndarray) -> None:
+        """As SuperTwistingObserver.reset: ŵ = q̇ (σ = 0), d̂ = 0."""
+        self._law[kernels.OBSERVER] = qd
+        self._law[kernels.D_HAT] = 0.0
 
 
 # ---------------------------------------------------------------------------------- factory

@@ -15,9 +15,9 @@ Timing convention of ``update(qd_measured, u_nom)``: ``qd_measured`` is the velo
 [t_k − h, t_k]. After the call ``d_hat`` estimates d over that period.
 
 ``update`` replaces the arrays it exposes (``d_hat``, ``w_hat``, ``z``), never writes them in place,
-so a caller may keep a reference as a snapshot. ``fused_torque`` (a law's step, one compiled call
-with the law's feedback and torque, kernels.py) updates them in place: the law's ``d_hat`` is valid
-until its next step.
+so a caller may keep a reference as a snapshot. A law (laws.py) runs its observer in place instead,
+on rows of its own buffer, in the compiled call of its step (kernels.py): the law's ``d_hat`` is
+valid until its next step.
 """
 
 from __future__ import annotations
@@ -134,19 +134,6 @@ class SuperTwistingObserver:
         self.w_hat, self.d_hat = w_hat, d_hat
         return d_hat
 
-    def fused_torque(
-        self, q, qd, q_d, qd_d, qdd_d, command, law_gains, m, n_hat, qd_n, friction, tau
-    ) -> None:
-        """This update and a law's step in one compiled call (laws.py, kernels.stdo_torque): ŵ, d̂
-        updated in place with ``command`` (the acceleration command of step k − delay), which is
-        then overwritten with a = ((kq e + kv ė) + q̈_d) − d̂; τ = M a + n̂ into ``tau`` from
-        pinocchio's M(q) and n̂ (both completed in place) and the friction at ``qd_n``;
-        ``law_gains`` = this observer's rows + (kq, kv)."""
-        kernels.stdo_torque(
-            q, qd, q_d, qd_d, qdd_d, command, self.w_hat, self.d_hat, law_gains,
-            m, n_hat, qd_n, friction.inv_v, friction.table, tau,
-        )  # fmt: skip
-
 
 class NonlinearDisturbanceObserver:
     r"""First-order nonlinear disturbance observer (Chen et al. 2000) in the acceleration domain.
@@ -205,13 +192,3 @@ class NonlinearDisturbanceObserver:
         kernels.ndo_update(qd_measured, u_nom, self.z, self._qd_prev, self._gains, z, d_hat)
         self.z, self.d_hat, self._qd_prev = z, d_hat, qd_measured.copy()
         return d_hat
-
-    def fused_torque(
-        self, q, qd, q_d, qd_d, qdd_d, command, law_gains, m, n_hat, qd_n, friction, tau
-    ) -> None:
-        """This update and a law's step in one compiled call, as SuperTwistingObserver's
-        (kernels.ndo_torque); z, q̇_prev and d̂ updated in place."""
-        kernels.ndo_torque(
-            q, qd, q_d, qd_d, qdd_d, command, self.z, self._qd_prev, self.d_hat, law_gains,
-            m, n_hat, qd_n, friction.inv_v, friction.table, tau,
-        )  # fmt: skip
