@@ -127,11 +127,11 @@ class DriveEmulator:
         self.time_s = 0.0
         self.communication_faults = 0
         self.rx = pdo.rx_image(n)  # last outputs received
-        self._rx_bytes = self.rx.view(np.uint8).data
+        self._rx_bytes = pdo.byte_view(self.rx)
         self.tx = pdo.tx_image(n)
-        self._tx_bytes = self.tx.view(np.uint8).data
+        self._tx_bytes = pdo.byte_view(self.tx)
         self._tx_ahead = pdo.tx_image(n)  # the inputs of a step made ahead (step_ahead)
-        self._tx_ahead_bytes = self._tx_ahead.view(np.uint8).data
+        self._tx_ahead_bytes = pdo.byte_view(self._tx_ahead)
         self._ahead_over = 0
         # Outputs arrive as the drive sees them; `delay` extra cycles pass before they act.
         delay = config.transport_delay_cycles
@@ -159,6 +159,9 @@ class DriveEmulator:
         # it, the noise row its sample took, and its undo (the buffers as they were)
         self._ahead: tuple[int, int, int] | None = None
         self._saved_f, self._saved_i = np.zeros_like(self._f), np.zeros_like(self._i)
+        # ... copied as bytes (a memcpy; np.copyto of each costs 0.4 µs)
+        self._f_bytes, self._saved_f_bytes = pdo.byte_view(self._f), pdo.byte_view(self._saved_f)
+        self._i_bytes, self._saved_i_bytes = pdo.byte_view(self._i), pdo.byte_view(self._saved_i)
         self.steps_ahead_kept = 0
         self.steps_ahead_undone = 0
         self._prepare_cycle_buffers()
@@ -286,8 +289,8 @@ class DriveEmulator:
             return False
         head, cycle = self._delay_head, self.cycle
         self.plant.save()
-        np.copyto(self._saved_f, self._f)
-        np.copyto(self._saved_i, self._i)
+        self._saved_f_bytes[:] = self._f_bytes
+        self._saved_i_bytes[:] = self._i_bytes
         self._advance()
         self._tx_ahead_bytes[:] = self._tx_bytes  # the statuswords as they are; the samples below
         self._ahead_over = self._sample(tx=self._tx_ahead)
@@ -322,8 +325,8 @@ class DriveEmulator:
             self._noise_row = noise_row
         self.time_s = self.cycle * self.period_s
         self.plant.restore()
-        np.copyto(self._f, self._saved_f)
-        np.copyto(self._i, self._saved_i)
+        self._f_bytes[:] = self._saved_f_bytes
+        self._i_bytes[:] = self._saved_i_bytes
 
     def _run_state_machines(self) -> None:
         """Each drive's mode and controlword applied; what they ran on kept (kernels.enqueue

@@ -33,6 +33,7 @@ import pybullet as p
 from drive_emulator import kernels
 from drive_emulator.joint import FlexibleJointParameters, FlexibleJoints, substeps_for
 from hilbase.urdf import movable_joints, sanitized_urdf
+from transport import pdo
 
 
 @dataclass
@@ -86,11 +87,17 @@ class Plant:
         self._no_qdd = np.zeros(self.n)  # the kernel's q̈ without armature (unused)
         self._state = np.zeros((2, self.n))  # rows q, q̇ (what read_state writes)
         self._q, self._qd = self._state
-        self._saved_state = np.zeros_like(self._state)  # save() / restore()
+        self._saved_state = np.zeros_like(self._state)  # save() / restore(), as bytes (a memcpy)
+        self._state_bytes, self._saved_state_bytes = (
+            pdo.byte_view(self._state),
+            pdo.byte_view(self._saved_state),
+        )
         self.client = p.connect(p.DIRECT)
         self._urdf_file = None
         self.joints = None if config.flexible is None else FlexibleJoints(config.flexible)
-        self._saved_joints = None if self.joints is None else np.zeros_like(self.joints.buffer)
+        if self.joints is not None:  # their buffer too
+            self._joints_bytes = pdo.byte_view(self.joints.buffer)
+            self._saved_joints_bytes = pdo.byte_view(np.zeros_like(self.joints.buffer))
         self.substeps = 1
         q0 = np.zeros(self.n) if initial_q is None else np.asarray(initial_q, float)
         self._build(q0, np.zeros(self.n))
@@ -290,9 +297,9 @@ class Plant:
 
     def save(self) -> None:
         """Keep what step() changes (joint states; the flexible joints' buffer) for restore()."""
-        np.copyto(self._saved_state, self._state)
-        if self.joints is not None and self._saved_joints is not None:
-            np.copyto(self._saved_joints, self.joints.buffer)
+        self._saved_state_bytes[:] = self._state_bytes
+        if self.joints is not None:
+            self._saved_joints_bytes[:] = self._joints_bytes
 
     def restore(self) -> None:
         """Back to the last save(), made since the last brake or payload change: the joint states
@@ -301,9 +308,9 @@ class Plant:
         state, body, client = self._saved_state, self.body, self.client
         for j, index in enumerate(self.joint_indices):
             p.resetJointState(body, index, float(state[0, j]), float(state[1, j]), physicsClientId=client)
-        np.copyto(self._state, state)
-        if self.joints is not None and self._saved_joints is not None:
-            np.copyto(self.joints.buffer, self._saved_joints)
+        self._state_bytes[:] = self._saved_state_bytes
+        if self.joints is not None:
+            self._joints_bytes[:] = self._saved_joints_bytes
 
     @property
     def braked(self) -> np.ndarray:

@@ -138,11 +138,11 @@ class ShmServer(EmulatorService):
         base = self.segment.mapping
         self._rx_slot: np.ndarray = np.frombuffer(base, pdo.RXPDO, self.n, REQ_OFFSET)
         self._tx_slot: np.ndarray = np.frombuffer(base, pdo.TXPDO, self.n, REP_OFFSET)
-        self._tx_bytes = self._tx_slot.view(np.uint8).data
+        self._tx_bytes = pdo.byte_view(self._tx_slot)
         self._rx = np.zeros(self.n, dtype=pdo.RXPDO)  # the outputs, copied out of the request slot
         # ... as bytes: a structured np.copyto of six records costs 1.2 µs, a byte copy 0.06 µs
-        self._rx_bytes = self._rx.view(np.uint8).data
-        self._rx_slot_bytes = self._rx_slot.view(np.uint8).data
+        self._rx_bytes = pdo.byte_view(self._rx)
+        self._rx_slot_bytes = pdo.byte_view(self._rx_slot)
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
         # a reply an injected delay holds: (due, monotonic s; seq, kind, payload, working counter)

@@ -320,7 +320,7 @@ class ShmLink:
             base = segment.mapping
             self._rx_slot = np.frombuffer(base, pdo.RXPDO, self.n_drives, REQ_OFFSET)
             self._tx_slot = np.frombuffer(base, pdo.TXPDO, self.n_drives, REP_OFFSET)
-            self._rx_bytes = self._rx_slot.view(np.uint8).data
+            self._rx_bytes = pdo.byte_view(self._rx_slot)
             self.al_state = np.zeros(self.n_drives, dtype=np.uint8)
             self.al_status_code = np.zeros(self.n_drives, dtype=np.uint16)
             self._al_all_op = False
