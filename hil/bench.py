@@ -750,7 +750,7 @@ def run_bench(
     progress=None,
     say=None,
     cyclictest: bool = True,
-    lockstep_seconds: float = 5.0,
+    lockstep_seconds: float = 20.0,
     live: bool = True,
     transport: str | None = None,
 ) -> dict:

@@ -899,8 +899,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench_cmd.add_argument(
         "--lockstep-seconds",
         type=float,
-        default=5.0,
-        help="simulated seconds of each lockstep speed run (default 5)",
+        default=20.0,
+        help="simulated seconds of each lockstep speed run (default 20: a run of a second or so, "
+        "the length of a hil compare case, in which a 10 ms stall of the machine weighs under 2 %%)",
     )
     bench_cmd.add_argument("--no-cyclictest", action="store_true", help="do not run cyclictest")
     bench_cmd.add_argument(
