@@ -130,8 +130,8 @@ def test_a_run_past_its_timeout_is_a_row_with_the_reason(tmp_path):
     assert time.monotonic() - started < 30
 
 
-def _hil_runs(marker: str) -> dict[int, int]:
-    """pid → parent pid of every `hil.cli run` whose arguments contain marker."""
+def _processes() -> dict[int, tuple[list[bytes], int]]:
+    """pid → (argv, parent pid) of every process."""
     found = {}
     for entry in os.listdir("/proc"):
         if not entry.isdigit():
@@ -141,9 +141,23 @@ def _hil_runs(marker: str) -> dict[int, int]:
             stat = Path(f"/proc/{entry}/stat").read_text()
         except OSError:
             continue
-        if b"hil.cli" in argv and b"run" in argv and any(marker.encode() in a for a in argv):
-            found[int(entry)] = int(stat.rsplit(")", 1)[1].split()[1])
+        found[int(entry)] = (argv, int(stat.rsplit(")", 1)[1].split()[1]))
     return found
+
+
+def _hil_runs(marker: str) -> dict[int, int]:
+    """pid → parent pid of every `hil.cli run` whose arguments contain marker and that has started
+    its emulator (it is mid-run: past its imports, in its session)."""
+    processes = _processes()
+    emulating = {ppid for argv, ppid in processes.values() if b"hil.cli" in argv and b"emulate" in argv}
+    return {
+        pid: ppid
+        for pid, (argv, ppid) in processes.items()
+        if pid in emulating
+        and b"hil.cli" in argv
+        and b"run" in argv
+        and any(marker.encode() in a for a in argv)
+    }
 
 
 def _alive(pid: int) -> bool:
@@ -198,13 +212,11 @@ def test_sweep_on_two_nodes_survives_a_killed_worker_resumes_and_reproduces(clus
     def kill_one_worker() -> None:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and not killed:
-            for pid, worker in _hil_runs(str(tmp_path)).items():
-                time.sleep(2.0)  # well into the run
-                if _alive(pid):
-                    os.kill(worker, signal.SIGKILL)
-                    killed.update(run=pid, worker=worker)
-                    return
-            time.sleep(0.2)
+            for pid, worker in _hil_runs(str(tmp_path)).items():  # mid-run: its emulator is up
+                os.kill(worker, signal.SIGKILL)
+                killed.update(run=pid, worker=worker)
+                return
+            time.sleep(0.05)
 
     killer = threading.Thread(target=kill_one_worker, daemon=True)
     killer.start()
