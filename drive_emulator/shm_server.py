@@ -143,6 +143,9 @@ class ShmServer(EmulatorService):
         # ... as bytes: a structured np.copyto of six records costs 1.2 µs, a byte copy 0.06 µs
         self._rx_bytes = pdo.byte_view(self._rx)
         self._rx_slot_bytes = pdo.byte_view(self._rx_slot)
+        self._pdo_bytes = self._rx_slot.nbytes, self._tx_slot.nbytes  # a request's, a reply's
+        self._emulator_tx = emulator.tx  # the inputs the cycle's path answers with, and their bytes
+        self._emulator_tx_bytes = pdo.byte_view(emulator.tx)
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
         # a reply an injected delay holds: (due, monotonic s; seq, kind, payload, working counter)
@@ -169,8 +172,11 @@ class ShmServer(EmulatorService):
                 self._reply(seq, KIND_PDO, tx.tobytes(), 0)
             else:  # the cycle's path: straight into the reply slot
                 self._held = None  # a newer reply than the one held: that one would be stale
-                pdo.write_image(self._tx_bytes, tx)
-                self._publish(seq, KIND_PDO, self._tx_slot.nbytes)
+                if tx is self._emulator_tx:
+                    self._tx_bytes[:] = self._emulator_tx_bytes
+                else:
+                    pdo.write_image(self._tx_bytes, tx)
+                self._publish(seq, KIND_PDO, self._pdo_bytes[1])
             return True
         if request is not None:
             reply = self.handle(request, now_s)
@@ -199,7 +205,7 @@ class ShmServer(EmulatorService):
             seq, kind, length = words[W_REQ_SEQ], words[W_REQ_KIND], words[W_REQ_LEN]
             cycle = words[W_REQ_CYCLE_LO] | words[W_REQ_CYCLE_HI] << 32
             request = None
-            if kind == KIND_PDO and length == self._rx_slot.nbytes:
+            if kind == KIND_PDO and length == self._pdo_bytes[0]:
                 self._rx_bytes[:] = self._rx_slot_bytes
             elif kind == KIND_MESSAGE and length <= SLOT_BYTES:
                 request = bytes(self.segment.bytes[REQ_OFFSET : REQ_OFFSET + length])
