@@ -158,10 +158,9 @@ class DriveEmulator:
         # a step made ahead of its outputs (step_ahead): the delay line's head and the cycle before
         # it, the noise row its sample took, and its undo (the buffers as they were)
         self._ahead: tuple[int, int, int] | None = None
-        self._saved_f, self._saved_i = np.zeros_like(self._f), np.zeros_like(self._i)
         # ... copied as bytes (a memcpy; np.copyto of each costs 0.4 µs)
-        self._f_bytes, self._saved_f_bytes = pdo.byte_view(self._f), pdo.byte_view(self._saved_f)
-        self._i_bytes, self._saved_i_bytes = pdo.byte_view(self._i), pdo.byte_view(self._saved_i)
+        self._f_bytes, self._saved_f_bytes = pdo.byte_view(self._f), pdo.byte_view(np.zeros_like(self._f))
+        self._i_bytes, self._saved_i_bytes = pdo.byte_view(self._i), pdo.byte_view(np.zeros_like(self._i))
         self.steps_ahead_kept = 0
         self.steps_ahead_undone = 0
         self._prepare_cycle_buffers()

@@ -144,7 +144,7 @@ class ShmServer(EmulatorService):
         self._rx_bytes = pdo.byte_view(self._rx)
         self._rx_slot_bytes = pdo.byte_view(self._rx_slot)
         self._pdo_bytes = self._rx_slot.nbytes, self._tx_slot.nbytes  # a request's, a reply's
-        self._emulator_tx = emulator.tx  # the inputs the cycle's path answers with, and their bytes
+        # the emulator's own inputs, which process data are answered with (process_data), as bytes
         self._emulator_tx_bytes = pdo.byte_view(emulator.tx)
         self._seen = words[W_REQ_SEQ]
         self.requests = 0
@@ -172,10 +172,7 @@ class ShmServer(EmulatorService):
                 self._reply(seq, KIND_PDO, tx.tobytes(), 0)
             else:  # the cycle's path: straight into the reply slot
                 self._held = None  # a newer reply than the one held: that one would be stale
-                if tx is self._emulator_tx:
-                    self._tx_bytes[:] = self._emulator_tx_bytes
-                else:
-                    pdo.write_image(self._tx_bytes, tx)
+                self._tx_bytes[:] = self._emulator_tx_bytes  # tx is the emulator's own (process_data)
                 self._publish(seq, KIND_PDO, self._pdo_bytes[1])
             return True
         if request is not None:
