@@ -27,6 +27,7 @@ from controller.cia402_master import SHUTDOWN, EnableSequence, ResetBudget, rese
 from controller.laws import make_law
 from controller.model import RigidBodyModel
 from controller.trajectory import Reference, ShiftedReference, build_reference, rerun_reference
+from hil.clock import DcPhaseServo, DeadlineClock
 from hil.config import FaultOptions, Scenario, transport_kind
 from hil.cyclelog import CycleLogWriter
 from hil.cyclic import BusLost, stop_drives, track
@@ -357,6 +358,30 @@ def check_start_pose(q_rad: np.ndarray, home_q_rad: np.ndarray, limit_deg: float
         )
 
 
+class EnablePacing:
+    """The real-time start-up enable's ``wait()``: one exchange a period, as the cyclic task that
+    follows sends them, on SYNC0's phase when the bus has it (DcPhaseServo, as the loop). The
+    drives act on outputs at their own cycle, and a DC drive only from its first SYNC0 event,
+    100 ms after the master armed it (SOEM's ecx_dcsync0): back-to-back frames would spend the
+    enable's timeout, counted in cycles, in a fraction of that."""
+
+    def __init__(self, link, period_s: float, spin_us: float) -> None:
+        period_ns = int(round(period_s * 1e9))
+        self.link = link
+        self.clock = DeadlineClock(period_ns, spin_ns=int(spin_us * 1000))
+        self.servo: DcPhaseServo | None = None
+        sync0 = getattr(link, "dc_sync0", None)
+        if sync0 is not None and sync0[1] == period_ns:  # else the loop refuses the bus (ConfigError)
+            self.servo = DcPhaseServo(sync0[1], sync0[0], link.dc_lead_ns)
+        self.waits = 0
+
+    def __call__(self) -> None:
+        if self.servo is not None and self.waits:  # the last exchange's frame says where SYNC0 is
+            self.clock.adjust(self.servo.update(self.link.dc_time_ns))
+        self.waits += 1
+        self.clock.wait()
+
+
 class CyclicBringUp:
     """The bring-up and enable sequence of a session's drives, shared by :class:`DriveSession` and
     the benchmark's in-process session: each sets the attributes declared here."""
@@ -410,8 +435,21 @@ class CyclicBringUp:
         self.hold_torque_nm = hold_torque_nm
         self.reset_budget = reset_budget(self.n, self.scenario.faults)  # shared with mid-run resets
         self.tx = enable_drives(
-            self.link, self.rx, self.tx, self._hold_permille, self.scenario.faults, self.reset_budget
+            self.link,
+            self.rx,
+            self.tx,
+            self._hold_permille,
+            self.scenario.faults,
+            self.reset_budget,
+            wait=self._enable_pacing(),
         )
+
+    def _enable_pacing(self):
+        """Real time: the enable's exchanges one a period (EnablePacing). Lockstep: none, every
+        exchange is a plant period."""
+        if self.clock != "realtime":
+            return None
+        return EnablePacing(self.link, self.scenario.period_s, self.scenario.cycle.spin_us)
 
     def _hold_permille(self, tx: np.ndarray) -> np.ndarray:
         return self.scaling.torque_to_permille(

@@ -292,3 +292,29 @@ def test_format_settings() -> None:
     txt = format_settings([RtSetting("sched_fifo", False, "EPERM"), RtSetting("gc", True, "disabled")])
     assert txt.splitlines()[0].split() == ["sched_fifo", "off", "EPERM"]
     assert txt.splitlines()[1].split()[:2] == ["gc", "ON"]
+
+
+class _DcLink:
+    """What EnablePacing reads of an EtherCAT link with SYNC0 (transport/ethercat_link.py)."""
+
+    dc_sync0 = (7_000_000, P)  # SYNC0 start (ns of DC system time), cycle
+    dc_lead_ns = 500_000
+    dc_time_ns = 7_000_000 + 50 * P - 500_000 + 200_000  # frames 200 µs later than the target
+
+
+def test_the_real_time_enable_is_paced_one_exchange_a_period_on_the_sync0_phase():
+    """hil.runner.EnablePacing: the start-up enable's wait() holds one exchange a period (back to
+    back, a DC drive's enable ran out of cycles before its first SYNC0 event) and steps the grid
+    onto SYNC0's phase from the first frame's DC time, as the loop's servo does."""
+    from hil.runner import EnablePacing
+
+    pacing = EnablePacing(_DcLink(), 0.001, spin_us=50)
+    start = time.monotonic()
+    pacing()  # no frame yet: the grid as it starts
+    first = pacing.clock.next_deadline_ns
+    pacing()  # the frame 200 µs late: the first step moves the grid 800 µs later (never earlier)
+    assert pacing.clock.next_deadline_ns - first == P + (P - 200_000)
+    for _ in range(8):
+        pacing()
+    assert time.monotonic() - start >= 9 * 0.001  # ten waits: nine periods at least
+    assert EnablePacing(object(), 0.001, 50).servo is None  # no SYNC0: paced on the period only

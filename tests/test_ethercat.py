@@ -51,12 +51,16 @@ def _close(master):
     master.close()
 
 
-def _enable(link, rx, max_cycles=50, late_allowed=0):
+def _enable(link, rx, max_cycles=50, late_allowed=0, period_s=0.0):
     """Walk the CiA-402 state machine with the shared table until Operation enabled; up to
-    ``late_allowed`` replies later than the receive timeout are tolerated (real time, loaded)."""
+    ``late_allowed`` replies later than the receive timeout are tolerated (real time, loaded).
+    ``period_s``: a pause between exchanges, as a real-time master's cycle (the drives of a
+    real-time emulator change state at their own 1 kHz, whatever the frame rate)."""
     states = []
     late = 0
     for _ in range(max_cycles):
+        if period_s:
+            time.sleep(period_s)
         try:
             tx = link.exchange(rx)
         except LinkError as error:
@@ -225,7 +229,8 @@ def test_realtime_clock_steps_the_plant_on_its_own():
         try:
             rx = pdo.rx_image(2)
             rx["mode"] = cia402.MODE_CST
-            _enable(link, rx, late_allowed=10)  # CI once saw cycle 2's reply come after 2 ms
+            # CI once saw cycle 2's reply come after 2 ms; back to back, 50 exchanges took 3 ms
+            _enable(link, rx, late_allowed=10, period_s=0.001)
             t0 = time.monotonic()
             lost = 0
             for _ in range(100):  # at 2 ms: the plant runs at 1 kHz regardless
