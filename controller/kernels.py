@@ -32,6 +32,8 @@ __all__ = [
     "friction_sign",
     "friction_torque",
     "solve_spd",
+    "solve_square",
+    "damped_least_squares",
 ]
 
 _V = "float64[::1]"
@@ -246,3 +248,69 @@ def solve_spd(m, tau, n_hat, work, a_out):
             acc -= work[k, i] * a_out[k]
         a_out[i] = acc / work[i, i]
     return True
+
+
+# -- the reference's inverse kinematics (controller/trajectory.py) --------------------------------
+# Offline, but its bits matter: the lockstep runs that follow are deterministic, and the reference
+# is their input. LAPACK's dgesv and BLAS's dgemm go through OpenBLAS, whose kernels (chosen by the
+# CPU) block and order their sums differently: the same curve came out differing in the last bits
+# on an Intel and an AMD machine, and every run after it with them. These loops sum in index order.
+_A = "float64[:, :]"  # pinocchio's Jacobians: any layout
+
+
+@_kernel(f"float64[::1]({_A}, float64[:])")
+def solve_square(a, b):
+    """x = A⁻¹ b by Gaussian elimination with partial pivoting (the first largest pivot). Raises
+    ZeroDivisionError if A is singular (a zero or non-finite pivot)."""
+    n = b.shape[0]
+    work = np.empty((n, n))
+    x = np.empty(n)
+    for i in range(n):
+        x[i] = b[i]
+        for j in range(n):
+            work[i, j] = a[i, j]
+    for k in range(n):
+        p = k
+        best = abs(work[k, k])
+        for i in range(k + 1, n):
+            if abs(work[i, k]) > best:
+                best = abs(work[i, k])
+                p = i
+        if not (best > 0.0 and best < np.inf):
+            raise ZeroDivisionError("singular matrix")
+        if p != k:
+            for j in range(n):
+                work[k, j], work[p, j] = work[p, j], work[k, j]
+            x[k], x[p] = x[p], x[k]
+        for i in range(k + 1, n):
+            f = work[i, k] / work[k, k]
+            for j in range(k + 1, n):
+                work[i, j] -= f * work[k, j]
+            x[i] -= f * x[k]
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for j in range(i + 1, n):
+            acc -= work[i, j] * x[j]
+        x[i] = acc / work[i, i]
+    return x
+
+
+@_kernel(f"float64[::1]({_A}, float64[:], float64)")
+def damped_least_squares(j, e, lam):
+    """dq = Jᵀ (J Jᵀ + λ I)⁻¹ e."""
+    rows, cols = j.shape
+    gram = np.empty((rows, rows))
+    for r in range(rows):
+        for s in range(rows):
+            acc = 0.0
+            for c in range(cols):
+                acc += j[r, c] * j[s, c]
+            gram[r, s] = acc + lam if r == s else acc
+    y = solve_square(gram, e)
+    dq = np.empty(cols)
+    for c in range(cols):
+        acc = 0.0
+        for r in range(rows):
+            acc += j[r, c] * y[r]
+        dq[c] = acc
+    return dq

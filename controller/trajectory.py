@@ -60,6 +60,7 @@ import numpy as np
 import pinocchio as pin
 from ruckig import DurationDiscretization, InputParameter, Result, Ruckig, Trajectory
 
+from controller import kernels
 from hilbase.errors import ConfigError
 from hilbase.urdf import build_pinocchio_model
 
@@ -289,8 +290,8 @@ class _Kin:
     @staticmethod
     def residual(oMf: pin.SE3, oMd: pin.SE3):
         e = pin.log6(oMf.actInv(oMd)).vector  # LOCAL twist taking oMf to oMd
-        pos = float(np.linalg.norm(oMd.translation - oMf.translation))
-        rot = float(np.linalg.norm(e[3:]))
+        pos = math.hypot(*(oMd.translation - oMf.translation))  # not BLAS's dot (kernels.solve_square)
+        rot = math.hypot(*e[3:])
         return e, pos, rot
 
 
@@ -303,9 +304,9 @@ def _solve_initial(kin: _Kin, oMd: pin.SE3, q_seed: np.ndarray) -> np.ndarray:
         e, pos, rot = kin.residual(oMf, oMd)
         if pos <= IK_TOL_POS_M and rot <= IK_TOL_ROT_RAD:
             return q
-        err = float(np.linalg.norm(e))
+        err = math.hypot(*e)
         lam = 1e-6 if err < 1e-3 else 1e-2 * min(err, 1.0)
-        dq = J.T @ np.linalg.solve(J @ J.T + lam * np.eye(6), e)
+        dq = kernels.damped_least_squares(J, e, lam)
         step = float(np.max(np.abs(dq)))
         if step > 0.2:
             dq *= 0.2 / step
@@ -337,7 +338,7 @@ def _track(kin: _Kin, oMd: pin.SE3, q_guess: np.ndarray, k: int, tau: float):
                 f"flange Jacobian {smin:.4g} < {SINGULAR_VALUE_MIN} (workspace boundary or wrist "
                 "singularity)"
             )
-        dq = np.linalg.solve(J, e)
+        dq = kernels.solve_square(J, e)
         if float(np.max(np.abs(dq))) > 0.5:  # a warm-started step this large means we are lost
             break
         q = pin.integrate(kin.model, q, dq)
@@ -405,7 +406,7 @@ def _reference_key(urdf_path, flange_frame: str, table: dict, period_s: float) -
     from hilbase import urdf as urdf_module
 
     digest = hashlib.sha256(b"hil reference v1\0")
-    for source in (Path(__file__), Path(urdf_module.__file__)):
+    for source in (Path(__file__), Path(kernels.__file__), Path(urdf_module.__file__)):
         digest.update(source.read_bytes())
     try:
         digest.update(Path(urdf_path).read_bytes())
@@ -524,11 +525,11 @@ def _compute_reference(urdf_path, flange_frame: str, table: dict, period_s: floa
             )
         smin_min = min(smin_min, smin)
         xd[:3] = v_d[k]
-        qd = np.linalg.solve(Jw, xd)
+        qd = kernels.solve_square(Jw, xd)
         pin.forwardKinematics(model_, data_, q, qd, zeros)
         drift = pin.getFrameClassicalAcceleration(model_, data_, fid, ref_lwa).vector
         xdd[:3] = a_d[k]
-        qdd = np.linalg.solve(Jw, xdd - drift)
+        qdd = kernels.solve_square(Jw, xdd - drift)
         qc[k], qdc[k], qddc[k] = q, qd, qdd
         q_guess = q + h * qd + (0.5 * h * h) * qdd
     # The curve starts and ends at rest by construction; remove round-off exactly.

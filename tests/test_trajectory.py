@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import re
 import tomllib
 from pathlib import Path
@@ -273,3 +274,43 @@ def test_a_cached_reference_is_the_computed_one_bit_for_bit(tmp_path, monkeypatc
     assert again.info["cache"] == "miss" and again.q_rad.tobytes() == computed.q_rad.tobytes()
     monkeypatch.setenv("HIL_CACHE_DIR", "")
     assert build_reference(URDF, FLANGE, table, period_s).info["cache"] == "off"
+
+
+def test_the_iks_linear_algebra_is_lapacks_and_refuses_a_singular_matrix():
+    """kernels.solve_square and damped_least_squares (the IK's, in index order): the numbers of
+    numpy's LAPACK and BLAS to rounding, for C- and Fortran-ordered matrices (pinocchio's)."""
+    from controller.kernels import damped_least_squares, solve_square
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        a = rng.normal(size=(6, 6)) + 3.0 * np.eye(6)
+        b = rng.normal(size=6)
+        for matrix in (a, np.asfortranarray(a)):
+            np.testing.assert_allclose(solve_square(matrix, b), np.linalg.solve(a, b), rtol=1e-9, atol=1e-12)
+            expected = a.T @ np.linalg.solve(a @ a.T + 0.01 * np.eye(6), b)
+            np.testing.assert_allclose(damped_least_squares(matrix, b, 0.01), expected, rtol=1e-9, atol=1e-12)
+    singular = np.ones((6, 6))
+    with pytest.raises(ZeroDivisionError):
+        solve_square(singular, np.ones(6))
+
+
+def test_the_reference_does_not_depend_on_the_cpus_blas_kernels(tmp_path):
+    """The same reference, bit for bit, with OpenBLAS's kernels for two CPU families (its
+    OPENBLAS_CORETYPE): LAPACK's solve made the curve differ in the last bits between an Intel and
+    an AMD machine, and every lockstep run after it (tests/test_flexible.py's reference log)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, numpy as np\n"
+        "from controller.trajectory import build_reference\n"
+        f"r = build_reference({str(URDF)!r}, {FLANGE!r}, {_table()!r}, {H!r})\n"
+        "np.save(sys.argv[1], np.stack([r.q_rad, r.qd_rad_s, r.qdd_rad_s2]))\n"
+    )
+    arrays = []
+    for core in ("Haswell", "Nehalem"):  # AVX2 and SSE kernels: both run on any x86-64 here
+        out = tmp_path / f"{core}.npy"
+        env = {**os.environ, "OPENBLAS_CORETYPE": core, "HIL_CACHE_DIR": ""}
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env, cwd=ROOT, timeout=300)
+        arrays.append(np.load(out))
+    assert arrays[0].tobytes() == arrays[1].tobytes()
