@@ -290,7 +290,7 @@ class _Kin:
     @staticmethod
     def residual(oMf: pin.SE3, oMd: pin.SE3):
         e = pin.log6(oMf.actInv(oMd)).vector  # LOCAL twist taking oMf to oMd
-        pos = math.hypot(*(oMd.translation - oMf.translation))  # not BLAS's dot (kernels.solve_square)
+        pos = math.hypot(*(oMd.translation - oMf.translation))  # not BLAS's dot: any CPU's bits
         rot = math.hypot(*e[3:])
         return e, pos, rot
 
