@@ -24,9 +24,10 @@ What happens in one period, in order (as in a drive sampling at the SYNC event):
 How a step is computed: the arithmetic of steps 2-5 runs in a few compiled loops over the joints
 (kernels.py: command, friction, sample; the rigid plant's armature and brake torque in plant.py) on
 preallocated buffers, rows = quantities, columns = drives, instead of some forty numpy calls on
-6-element arrays. numpy still computes tanh, exp and sin between the kernels, and pinocchio, PyBullet
-and the noise generator are called as before (the noise drawn for 32 samples at a time: the same
-numbers), so the results are bit for bit those of the plain numpy expressions of the model
+6-element arrays. The friction's tanh, exp and sin are libm's, called from the kernel (numpy's SIMD
+ones give other last bits on CPUs with and without AVX-512); pinocchio, PyBullet and the noise
+generator are called as before (the noise drawn for 32 samples at a time: the same numbers), so the
+results are bit for bit those of the plain expressions of the model with libm's functions
 (tests/test_emulator_kernels.py holds them). The Python loop over the drives' state machines runs
 only when a controlword or mode changed (the command kernel says so) or a transition is timed.
 """
@@ -179,8 +180,6 @@ class DriveEmulator:
         self._limit_permille = self._i[kernels.LIMIT_PERMILLE]
         self._rx_controlword = self.rx["controlword"]
         self._rx_mode = self.rx["mode"]
-        self._tanh_arg, self._tanh = f[kernels.TANH_ARG], f[kernels.TANH]
-        self._exp, self._sin = f[kernels.EXP], f[kernels.SIN]
         # Measurement noise: the generator's stream as three calls normal(0, std, n) a sample, in
         # the order position, velocity, torque (each is 0 + std·z), drawn NOISE_BLOCK_SAMPLES
         # samples at a time (the same numbers: a generator fills an array in order; one call a
@@ -366,11 +365,6 @@ class DriveEmulator:
                 self.drives[j].quick_stop_completed()
                 self._drive_state_changed()
 
-        # Friction (kernels.friction); numpy computes s = tanh(q̇/v_s), exp(−b·b), sin(k·q + φ)
-        # (its SIMD functions, whose last bits libm's would not reproduce).
-        np.tanh(self._tanh_arg, out=self._tanh)
-        np.exp(self._exp, out=self._exp)
-        np.sin(self._sin, out=self._sin)
         _friction(self._f, motor)
         # Friction acts on the motor side: the joint's, if rigid (the net torque), else the rotor's.
         if self._rigid_plant:

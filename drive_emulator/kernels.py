@@ -3,9 +3,9 @@ some forty numpy calls on 6-element arrays, each of which costs more in dispatch
 
 Bit for bit what the plain numpy expressions give: every kernel does, per element, the same IEEE
 operations in the same order (+ − × ÷, min/max, |x|, rint half to even, casts), and fastmath is off
-(no reassociation, no fused multiply-add). Transcendentals are not computed here: numpy's tanh, exp
-and sin (SIMD) differ from libm's in the last bit for some inputs, so the emulator calls numpy
-between the kernels — `command` writes their arguments, `friction` reads their values. The
+(no reassociation, no fused multiply-add). The friction's tanh, exp and sin are libm's, called from
+the kernel: numpy's SIMD versions, which the emulator called between the kernels until 2026-12-24,
+give other last bits on a CPU with AVX-512 than on one without, and the plant with them. The
 plant's own kernels: `rigid_torque` (armature and brake, plant.py) and `flexible_substep` (joint.py).
 
 The state is packed in a few preallocated 2-D float64 buffers, rows = quantities, columns = joints
@@ -14,6 +14,8 @@ Signatures are explicit, so the kernels compile (or load from the on-disk cache)
 """
 
 from __future__ import annotations
+
+import math
 
 import numba
 import numpy as np
@@ -33,9 +35,7 @@ NOISE_STD = 17  # 3 rows: the std of each noisy measurement, in the order positi
 # per cycle
 MOTOR_TORQUE = 20  # after saturation and enable (what the motor makes)
 FRICTION = 21
-TANH_ARG, TANH = 22, 23  # q̇/v_stribeck → s = tanh(q̇/v_stribeck)
-EXP = 24  # −b·b with b = q̇/v_stiction, then exp of it (in place)
-SIN = 25  # k·q + φ, then sin of it (in place)
+# rows 22-28: free
 OVERSPEED = 29  # 1.0 where |q̇_motor| > the overspeed limit
 NET_TORQUE = 30  # motor torque − friction: a rigid joint's torque (plant.py takes it as it is)
 ROWS = 31
@@ -86,8 +86,8 @@ def enqueue(rx, ints, row):
 @_kernel(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]))
 def command(rx, ints, head, f, motor):
     """This cycle's command into the delay line, the one from `delay` cycles ago out: the motor
-    torque, and the transcendentals' arguments from the motor state (rows q, q̇). Returns the new
-    head; −1, nothing done, when a controlword or mode changed (the state machines run first)."""
+    torque. Returns the new head; −1, nothing done, when a controlword or mode changed (the state
+    machines run first)."""
     depth = ints.shape[0] - DELAY_LINE
     if not enqueue(rx, ints, DELAY_LINE + head):
         return -1
@@ -98,29 +98,25 @@ def command(rx, ints, head, f, motor):
         limit = ints[LIMIT_PERMILLE, j]
         permille = np.minimum(np.maximum(ints[read, j], -limit), limit)
         f[MOTOR_TORQUE, j] = (np.float64(permille) * f[NM_PER_PERMILLE, j]) * f[ENABLED, j]
-        qd = motor[1, j]
-        f[TANH_ARG, j] = qd / f[STRIBECK_VELOCITY, j]
-        b = qd / f[STICTION_VELOCITY, j]
-        f[EXP, j] = (-b) * b
-        f[SIN, j] = f[RIPPLE_CYCLES, j] * motor[0, j] + f[RIPPLE_PHASE, j]
     return head
 
 
 @_kernel(void(float64[:, ::1], float64[:, ::1]))
 def friction(f, motor):
     """friction = (fv1·q̇ + fv2·s·q̇·q̇ + fc·s + fo + (stiction·exp(−b·b) + μ·|τ_motor|)·s
-    + ripple·sin(k·q + φ)) · released, summed left to right; TANH, EXP, SIN hold the numpy values.
-    Also the net torque, motor torque − friction."""
+    + ripple·sin(k·q + φ)) · released, summed left to right, with s = tanh(q̇/v_stribeck) and
+    b = q̇/v_stiction from the motor state (rows q, q̇). Also the net torque, motor torque − friction."""
     for j in range(f.shape[1]):
         qd = motor[1, j]
-        s = f[TANH, j]
+        s = math.tanh(qd / f[STRIBECK_VELOCITY, j])
+        b = qd / f[STICTION_VELOCITY, j]
         total = f[FV1, j] * qd
         total = total + ((f[FV2, j] * s) * qd) * qd
         total = total + f[FC, j] * s
         total = total + f[FO, j]
-        load = f[EXP, j] * f[STICTION_NM, j] + abs(f[MOTOR_TORQUE, j]) * f[LOAD_FRICTION, j]
+        load = math.exp((-b) * b) * f[STICTION_NM, j] + abs(f[MOTOR_TORQUE, j]) * f[LOAD_FRICTION, j]
         total = total + load * s
-        total = total + f[SIN, j] * f[RIPPLE_NM, j]
+        total = total + math.sin(f[RIPPLE_CYCLES, j] * motor[0, j] + f[RIPPLE_PHASE, j]) * f[RIPPLE_NM, j]
         f[FRICTION, j] = total * f[RELEASED, j]  # a braked joint does not slide
         f[NET_TORQUE, j] = f[MOTOR_TORQUE, j] - f[FRICTION, j]
 

@@ -4,6 +4,12 @@ out here in plain numpy: the motor torque, the friction and the sampled TxPDO mu
 from __future__ import annotations
 
 import dataclasses
+import math
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,11 +19,17 @@ from drive_emulator.config import NoiseConfig, load_emulator_config
 from transport import cia402, pdo
 
 ARM6_FLEXIBLE = ARM6_DRIVES.parent / "drives_flexible.toml"
+REPO = Path(__file__).resolve().parents[1]
 NOISE = {
     "none": NoiseConfig(seed=1),
     "all": NoiseConfig(seed=5, position_counts_std=2.0, velocity_rad_s_std=0.001, torque_permille_std=2.0),
     "position_and_torque": NoiseConfig(seed=7, position_counts_std=3.0, torque_permille_std=1.5),
 }
+
+
+def _libm(function, x: np.ndarray) -> np.ndarray:
+    """libm's function elementwise (the kernels call it; numpy's SIMD ufuncs differ by CPU)."""
+    return np.array([function(v) for v in x])
 
 
 class Oracle:
@@ -54,15 +66,15 @@ class Oracle:
 
     def friction(self, q, qd, torque, released) -> np.ndarray:
         e = self.e
-        s = np.tanh(qd / e.stribeck_velocity)
+        s = _libm(math.tanh, qd / e.stribeck_velocity)
         b = qd / e.stiction_velocity
         friction = (
             e.fv1 * qd
             + e.fv2 * s * qd * qd
             + e.fc * s
             + e.fo
-            + (e.stiction_nm * np.exp(-b * b) + e.load_friction * np.abs(torque)) * s
-            + e.ripple_nm * np.sin(e.ripple_cycles * q + e.ripple_phase)
+            + (e.stiction_nm * _libm(math.exp, -b * b) + e.load_friction * np.abs(torque)) * s
+            + e.ripple_nm * _libm(math.sin, e.ripple_cycles * q + e.ripple_phase)
         )
         return friction * released
 
@@ -195,3 +207,27 @@ def test_flexible_substep_matches_the_numpy_model():
         np.testing.assert_array_equal(joints.omega, omega, err_msg=f"sub-step {k}")
         np.testing.assert_array_equal(joints.theta, theta, err_msg=f"sub-step {k}")
     assert limited > 10  # the voltage bound was active in some sub-steps
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="numpy's x86 SIMD dispatch")
+def test_the_plant_does_not_depend_on_numpys_simd_dispatch(tmp_path):
+    """300 cycles of tests/data/make_rigid_reference.py's session (enable, random torques, quick
+    stop, noise, 3.2 kg) give the same TxPDO images and plant states with numpy's AVX-512 loops
+    switched off: with numpy's tanh, exp and sin in the step they did not (the joint velocities'
+    last bits), so a CPU without AVX-512 ran another plant."""
+    script = (
+        "import sys, numpy as np\n"
+        "sys.path.insert(0, 'tests/data')\n"
+        "from make_rigid_reference import emulator_run\n"
+        "from pathlib import Path\n"
+        "tx, q, qd = emulator_run(Path('configs/arm6/drives.toml'))\n"
+        "np.save(sys.argv[1], np.concatenate([tx.view(np.uint8).ravel(), q.view(np.uint8).ravel(), qd.view(np.uint8).ravel()]))\n"
+    )
+    no_avx512 = "AVX512F AVX512CD AVX512_SKX AVX512_CLX AVX512_CNL AVX512_ICL AVX512_SPR X86_V4"
+    images = []
+    for name, extra in (("default", {}), ("no_avx512", {"NPY_DISABLE_CPU_FEATURES": no_avx512})):
+        out = tmp_path / f"{name}.npy"
+        env = {**os.environ, **extra}
+        subprocess.run([sys.executable, "-c", script, str(out)], check=True, env=env, cwd=REPO, timeout=300)
+        images.append(np.load(out))
+    assert images[0].tobytes() == images[1].tobytes()

@@ -225,7 +225,9 @@ def test_flexible_config_errors_name_key_value_and_bound(tmp_path):
 
 def test_rigid_switch_reproduces_the_plant_before_flexible_joints():
     """drives.toml (joint_model rigid by default): 300 cycles of enable, random torques, a quick stop,
-    noise on, 3.2 kg payload — every tx image and the plant's state bit for bit as main's code gave."""
+    noise on, 3.2 kg payload — every tx image and the plant's state bit for bit as the reference's
+    (tests/data/make_rigid_reference.py: made before flexible joints, and again when the friction's
+    tanh, exp and sin became libm's)."""
     reference = np.load(DATA / "rigid_reference.npz")
     tx, q, qd = emulator_run(REPO / "configs" / "arm6" / "drives.toml")
     for k in range(len(tx)):
@@ -236,8 +238,7 @@ def test_rigid_switch_reproduces_the_plant_before_flexible_joints():
 def test_rigid_switch_gives_the_same_cycle_log_record_by_record():
     """A short lockstep PPC+STDO run at 3.2 kg over ZeroMQ: every cycle-log record (timing fields
     aside) equal to the reference's (tests/data/make_rigid_reference.py: logged since the
-    controller's arithmetic was compiled, on a plant that is bit for bit the one before flexible
-    joints, as the test above checks)."""
+    controller's arithmetic was compiled, on the plant the test above checks)."""
     reference = np.load(DATA / "rigid_reference.npz")
     records = lockstep_log()
     np.testing.assert_array_equal(np.array(records["q"][:200]), reference["log_q_head"])
