@@ -358,12 +358,13 @@ def check_start_pose(q_rad: np.ndarray, home_q_rad: np.ndarray, limit_deg: float
         )
 
 
-class EnablePacing:
-    """The real-time start-up enable's ``wait()``: one exchange a period, as the cyclic task that
-    follows sends them, on SYNC0's phase when the bus has it (DcPhaseServo, as the loop). The
-    drives act on outputs at their own cycle, and a DC drive only from its first SYNC0 event,
-    100 ms after the master armed it (SOEM's ecx_dcsync0): back-to-back frames would spend the
-    enable's timeout, counted in cycles, in a fraction of that."""
+class CyclePacing:
+    """``wait()`` of the real-time exchanges outside the loop (the start-up enable, the shutdown
+    and the stop after an error): one exchange a period, as the cyclic task sends them, on SYNC0's
+    phase when the bus has it (DcPhaseServo, as the loop). Their limits are counted in cycles, and
+    the drives act at their own: a DC drive only from its first SYNC0 event, 100 ms after the
+    master armed it (SOEM's ecx_dcsync0), and a quick-stop ramp takes its time. Back to back, the
+    enable's 2000 cycles took ~100 ms here, and the stop's 1000 would cut the ramp short."""
 
     def __init__(self, link, period_s: float, spin_us: float) -> None:
         period_ns = int(round(period_s * 1e9))
@@ -441,15 +442,15 @@ class CyclicBringUp:
             self._hold_permille,
             self.scenario.faults,
             self.reset_budget,
-            wait=self._enable_pacing(),
+            wait=self._pacing(),
         )
 
-    def _enable_pacing(self):
-        """Real time: the enable's exchanges one a period (EnablePacing). Lockstep: none, every
-        exchange is a plant period."""
+    def _pacing(self):
+        """Real time: one exchange a period (CyclePacing). Lockstep: none, every exchange is a
+        plant period."""
         if self.clock != "realtime":
             return None
-        return EnablePacing(self.link, self.scenario.period_s, self.scenario.cycle.spin_us)
+        return CyclePacing(self.link, self.scenario.period_s, self.scenario.cycle.spin_us)
 
     def _hold_permille(self, tx: np.ndarray) -> np.ndarray:
         return self.scaling.torque_to_permille(
@@ -606,10 +607,13 @@ class DriveSession(CyclicBringUp):
             self.link.answer_timeout_s = self._bring_up_timeout_s
         try:
             if self.started and self.link.is_open and hasattr(self, "tx"):
+                wait = self._pacing()
                 if kind is None:
                     self.rx["controlword"] = SHUTDOWN  # → Ready to switch on: torque off, brakes on
                     self.rx["target_torque"] = 0
                     for _ in range(SHUTDOWN_CYCLES):
+                        if wait is not None:
+                            wait()
                         self.tx = self.link.exchange(self.rx)
                 elif not isinstance(value, LinkLost) or isinstance(value, BusLost):
                     self.tx = stop_drives(
@@ -619,6 +623,7 @@ class DriveSession(CyclicBringUp):
                         self.scaling,
                         self.scenario.faults.reaction,
                         self.scenario.cycle.max_missed_frames,
+                        wait,
                     )
         finally:
             self._close()

@@ -295,7 +295,7 @@ def test_format_settings() -> None:
 
 
 class _DcLink:
-    """What EnablePacing reads of an EtherCAT link with SYNC0 (transport/ethercat_link.py)."""
+    """What CyclePacing reads of an EtherCAT link with SYNC0 (transport/ethercat_link.py)."""
 
     dc_sync0 = (7_000_000, P)  # SYNC0 start (ns of DC system time), cycle
     dc_lead_ns = 500_000
@@ -303,12 +303,12 @@ class _DcLink:
 
 
 def test_the_real_time_enable_is_paced_one_exchange_a_period_on_the_sync0_phase():
-    """hil.runner.EnablePacing: the start-up enable's wait() holds one exchange a period (back to
+    """hil.runner.CyclePacing: the start-up enable's wait() holds one exchange a period (back to
     back, a DC drive's enable ran out of cycles before its first SYNC0 event) and steps the grid
     onto SYNC0's phase from the first frame's DC time, as the loop's servo does."""
-    from hil.runner import EnablePacing
+    from hil.runner import CyclePacing
 
-    pacing = EnablePacing(_DcLink(), 0.001, spin_us=50)
+    pacing = CyclePacing(_DcLink(), 0.001, spin_us=50)
     start = time.monotonic()
     pacing()  # no frame yet: the grid as it starts
     first = pacing.clock.next_deadline_ns
@@ -317,4 +317,4 @@ def test_the_real_time_enable_is_paced_one_exchange_a_period_on_the_sync0_phase(
     for _ in range(8):
         pacing()
     assert time.monotonic() - start >= 9 * 0.001  # ten waits: nine periods at least
-    assert EnablePacing(object(), 0.001, 50).servo is None  # no SYNC0: paced on the period only
+    assert CyclePacing(object(), 0.001, 50).servo is None  # no SYNC0: paced on the period only
