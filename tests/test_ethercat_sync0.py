@@ -85,9 +85,11 @@ class Sync0Master:
     def to_op(self) -> None:
         # As SOEM's simple_test: process data flowing, the request repeated until every slave is
         # in OP (once here the first request went unheeded for 50 cycles on a loaded machine).
-        self.master.state = pysoem.OP_STATE
+        # state_check overwrites master.state with the state it reads: set before each write, or
+        # the repeats request SAFE-OP.
         for attempt in range(200):
             if attempt % 20 == 0:
+                self.master.state = pysoem.OP_STATE
                 self.master.write_state()
             self.exchange_at(0.5)
             if self.master.state_check(pysoem.OP_STATE, 1000) == pysoem.OP_STATE:
