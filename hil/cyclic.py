@@ -230,6 +230,20 @@ class CycleMonitor:
         self.suppressed = 0
 
 
+def sync0_servo(link, period_s: float) -> DcPhaseServo | None:
+    """The servo that keeps a real-time master's frames on the bus's SYNC0 grid (None: no SYNC0)."""
+    sync0 = getattr(link, "dc_sync0", None)
+    if sync0 is None:
+        return None
+    start_ns, cycle_ns = sync0
+    if cycle_ns != int(round(period_s * 1e9)):
+        raise ConfigError(
+            f"SYNC0 cycle {cycle_ns} ns (bus.sync0_cycle_ns) differs from the loop's period "
+            f"{period_s * 1e9:.0f} ns: the loop cannot follow SYNC0"
+        )
+    return DcPhaseServo(cycle_ns, start_ns, link.dc_lead_ns)
+
+
 def session_clock(session, clock: str | None = None) -> str:
     """The clock a session runs on: the argument, else ``session.clock``, else the scenario's."""
     mode = clock or getattr(session, "clock", None) or session.scenario.cycle.clock
@@ -379,16 +393,8 @@ class _Loop:
             self.clock = DeadlineClock(int(round(self.period_s * 1e9)), spin_ns=int(opts.spin_us * 1000))
         # EtherCAT with SYNC0, real time: the grid follows the reference clock (DcPhaseServo), each
         # frame's phase error kept for the run's summary
-        self.dc: DcPhaseServo | None = None
-        sync0 = getattr(session.link, "dc_sync0", None) if self.realtime else None
-        if sync0 is not None:
-            start_ns, cycle_ns = sync0
-            if cycle_ns != int(round(self.period_s * 1e9)):
-                raise ConfigError(
-                    f"SYNC0 cycle {cycle_ns} ns (bus.sync0_cycle_ns) differs from the loop's period "
-                    f"{self.period_s * 1e9:.0f} ns: the loop cannot follow SYNC0"
-                )
-            self.dc = DcPhaseServo(cycle_ns, start_ns, session.link.dc_lead_ns)
+        self.dc = sync0_servo(session.link, self.period_s) if self.realtime else None
+        if self.dc is not None:
             self.dc_phase_ns = np.zeros(steps, dtype=np.int64)
             self.dc_frames = 0
         faults = session.scenario.faults

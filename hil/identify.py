@@ -34,8 +34,9 @@ from hil.runner import DriveSession, track
 SETTLE_S = 0.5
 WHERE = "identification"  # the table named in configuration errors
 # The excitation optimisation's budget in cost evaluations: the same excitation however fast the
-# machine (OpenBLAS's CPU-chosen kernels aside: README, On another CPU; a wall-clock budget, the default before, stopped it wherever the machine had got to). The shipped
-# scenario's two optimisations converge in 6 836 and 3 811 (50 s and 29 s on the 2-core VM).
+# machine (OpenBLAS's CPU-chosen kernels aside: README, On another CPU; a wall-clock budget, the
+# default before, stopped it wherever the machine had got to). The shipped scenario's two
+# optimisations converge in 6 836 and 3 811 (50 s and 29 s on the 2-core VM).
 DEFAULT_MAX_EVALUATIONS = 10_000
 FRICTION_KEYS = ("fv1", "fv2", "fc", "fo")
 

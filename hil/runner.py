@@ -27,10 +27,10 @@ from controller.cia402_master import SHUTDOWN, EnableSequence, ResetBudget, rese
 from controller.laws import make_law
 from controller.model import RigidBodyModel
 from controller.trajectory import Reference, ShiftedReference, build_reference, rerun_reference
-from hil.clock import DcPhaseServo, DeadlineClock
+from hil.clock import DeadlineClock
 from hil.config import FaultOptions, Scenario, transport_kind
 from hil.cyclelog import CycleLogWriter
-from hil.cyclic import BusLost, stop_drives, track
+from hil.cyclic import BusLost, stop_drives, sync0_servo, track
 from hilbase.errors import ConfigError, HilError
 from hilbase.rt import helper_env
 from transport import cia402, pdo
@@ -367,13 +367,9 @@ class CyclePacing:
     enable's 2000 cycles took ~100 ms here, and the stop's 1000 would cut the ramp short."""
 
     def __init__(self, link, period_s: float, spin_us: float) -> None:
-        period_ns = int(round(period_s * 1e9))
         self.link = link
-        self.clock = DeadlineClock(period_ns, spin_ns=int(spin_us * 1000))
-        self.servo: DcPhaseServo | None = None
-        sync0 = getattr(link, "dc_sync0", None)
-        if sync0 is not None and sync0[1] == period_ns:  # else the loop refuses the bus (ConfigError)
-            self.servo = DcPhaseServo(sync0[1], sync0[0], link.dc_lead_ns)
+        self.clock = DeadlineClock(int(round(period_s * 1e9)), spin_ns=int(spin_us * 1000))
+        self.servo = sync0_servo(link, period_s)
         self.waits = 0
 
     def __call__(self) -> None:
