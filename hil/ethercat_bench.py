@@ -89,11 +89,13 @@ def echo_server_main(
     rt_priority: int | None,
     spin_us: float = 0.0,
     period_s: float = 0.001,
+    result_pipe=None,
 ) -> None:
     """The floor's far end: every EtherCAT frame on `ifname` goes straight back (reply MAC).
-    `spin_us`: poll in a window this wide around the next frame, as the emulator's server does."""
+    `spin_us`: poll in a window this wide around the next frame, as the emulator's server does.
+    Its answer times (server.AnswerTimes.summary) go to `result_pipe` when stopped."""
     from drive_emulator.ethercat.frame import REPLY_SRC_MAC
-    from drive_emulator.ethercat.server import FrameWait, open_socket
+    from drive_emulator.ethercat.server import AnswerTimes, FrameWait, open_socket
     from hilbase.rt import prepare_realtime
 
     sock = open_socket(ifname)
@@ -101,6 +103,7 @@ def echo_server_main(
     prepare_realtime(priority=rt_priority)
     buf = bytearray(9216)
     view = memoryview(buf)
+    answer_times = AnswerTimes()
     ready_event.set()
     while not stop_event.is_set():
         if not frames.wait(0.05):
@@ -109,11 +112,15 @@ def echo_server_main(
             n = sock.recv_into(buf)
         except BlockingIOError:
             continue
+        read_ns = time.perf_counter_ns()
         arrival_s = time.monotonic()
         buf[6:12] = REPLY_SRC_MAC
+        answer_times.record(time.perf_counter_ns() - read_ns)
         sock.send(view[:n])
         frames.expect(arrival_s + period_s)
     sock.close()
+    if result_pipe is not None:
+        result_pipe.send(answer_times.summary())
 
 
 def bench_echo(
@@ -182,19 +189,24 @@ def echo_veth(
 
     ctx = mp.get_context("spawn")
     stop, ready = ctx.Event(), ctx.Event()
+    receiver, sender = ctx.Pipe(duplex=False)
     process = ctx.Process(
         target=echo_server_main,
         name="hil-ethercat-echo",
         daemon=True,
-        args=(emulator_if, stop, ready, rt_priority, spin_us),
+        args=(emulator_if, stop, ready, rt_priority, spin_us, 0.001, sender),
     )
     process.start()
     try:
         if not ready.wait(30):
             raise RuntimeError(f"echo process did not come up on {emulator_if}")
-        return bench_echo(
+        result = bench_echo(
             master_if, frame_bytes, seconds, rt_priority=None if rt_priority is None else rt_priority - 1
         )
+        stop.set()
+        if receiver.poll(5):
+            result.update(receiver.recv())
+        return result
     finally:
         stop.set()
         process.join(5)
@@ -299,6 +311,8 @@ def bench_veth(
             "skipped_ticks",
             "watchdog_trips",
             "cpu_s",  # the server's CPU time over the bus session (bring-up and bench), spin included
+            "answer_p50_us",  # from a frame read to its reply ready to send (server.AnswerTimes)
+            "answer_p99_us",
         )
     }
     return result
@@ -327,6 +341,12 @@ def format_result(e: dict) -> str:
             "rtt_over_spinning_echo",
         ),
     )
+    server = e.get("server", {})
+    if server.get("answer_p50_us") is not None:
+        line += (
+            f"\nthe emulated ESCs' answer, from a frame read to its reply ready to send: "
+            f"p50 {server['answer_p50_us']:.1f} µs, p99 {server['answer_p99_us']:.1f} µs"
+        )
     for key, title, ratio in floors:
         echo = e.get(key)
         if echo and echo.get("rtt_p50_us") is not None:
@@ -335,6 +355,8 @@ def format_result(e: dict) -> str:
                 f"p99 {echo['rtt_p99_us']:.1f} µs, max {echo['rtt_max_us']:.0f} µs ({echo['lost']} lost); "
                 f"LRW ÷ it: p50 {e[ratio + '_p50']:.2f}×, p99 {e[ratio + '_p99']:.2f}×"
             )
+            if echo.get("answer_p50_us") is not None:
+                line += f"; its answer p50 {echo['answer_p50_us']:.1f} µs, p99 {echo['answer_p99_us']:.1f} µs"
     return line
 
 

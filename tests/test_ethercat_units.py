@@ -933,6 +933,7 @@ def test_frame_wait_polls_only_inside_the_window_around_the_expected_frame():
     (select with no timeout) inside it, never returns before its timeout without a frame, and
     returns at once when one is waiting."""
     import socket
+    import threading
     import time
 
     from drive_emulator.ethercat.server import FrameWait
@@ -963,10 +964,35 @@ def test_frame_wait_polls_only_inside_the_window_around_the_expected_frame():
         b.send(b"frame")
         frames.expect(time.monotonic())  # inside the window with a frame waiting: at once
         assert frames.wait(1.0)
-        assert FrameWait(a, spin_s=0.0).wait(1.0)  # no spin: a plain select
+        # Waiting before the polls began: when it arrived is not known (the server asks the kernel).
+        assert frames.polled_at_s is None
+        assert FrameWait(a, spin_s=0.0).wait(1.0) and frames.polled_at_s is None  # a plain select
+        a.recv(100)
+
+        # A frame a poll sees after an empty poll arrived between the two: its time is the poll's.
+        frames.select = select
+        frames.expect(time.monotonic() + 0.005)  # window [now - 5 ms, now + 15 ms]
+        sent_s = []
+        threading.Timer(0.003, lambda: sent_s.append(time.monotonic()) or b.send(b"frame")).start()
+        assert frames.wait(1.0)
+        # (the poll reads the clock, then looks: a send in between is seen a poll early, µs)
+        assert frames.polled_at_s is not None and abs(frames.polled_at_s - sent_s[0]) < 0.001
     finally:
         a.close()
         b.close()
+
+
+def test_answer_times_keep_the_last_frames_and_summarise_them_in_microseconds():
+    from drive_emulator.ethercat.server import AnswerTimes
+
+    times = AnswerTimes(size=100)
+    assert times.summary() == {}
+    for ns in range(1000, 101_000, 1000):  # 1 .. 100 µs
+        times.record(ns)
+    assert times.summary() == {"answer_p50_us": 50.5, "answer_p99_us": 99.01, "answer_max_us": 100.0}
+    for _ in range(100):  # the ring keeps the last 100: the slow ones have left it
+        times.record(2000)
+    assert times.summary() == {"answer_p50_us": 2.0, "answer_p99_us": 2.0, "answer_max_us": 2.0}
 
 
 def test_the_server_spins_by_default_only_in_real_time_at_a_real_time_priority_on_two_cpus():

@@ -30,6 +30,8 @@ import socket
 import struct
 import time
 
+import numpy as np
+
 from drive_emulator.ethercat.chain import CLOCKS, EscChain
 from drive_emulator.ethercat.frame import ETHERTYPE_ECAT
 
@@ -83,6 +85,9 @@ class FrameWait:
         self.sock = sock
         self.spin_s = spin_s
         self._from_s = self._until_s = 0.0
+        # When a poll of the window saw the frame waiting (monotonic s), None if select woke for
+        # it: the frame arrived since the poll before, a few µs at most.
+        self.polled_at_s: float | None = None
 
     def expect(self, due_s: float) -> None:
         """The next frame is due at `due_s` (monotonic s): open the window around it."""
@@ -99,6 +104,7 @@ class FrameWait:
 
     def wait(self, timeout_s: float) -> bool:
         """Whether a frame is waiting, within `timeout_s`."""
+        self.polled_at_s = None
         now = time.monotonic()
         end = now + timeout_s
         if now >= self._until_s or end <= self._from_s:
@@ -106,10 +112,35 @@ class FrameWait:
         if now < self._from_s and self.select(self._from_s - now):
             return True
         stop = min(end, self._until_s)
-        while time.monotonic() < stop:
+        empty_polls = 0
+        while (now := time.monotonic()) < stop:
             if self.select(0.0):
+                if empty_polls:  # not already waiting when the polls began
+                    self.polled_at_s = now
                 return True
+            empty_polls += 1
         return end > stop and self.select(end - time.monotonic())
+
+
+class AnswerTimes:
+    """How long each frame took from read to reply ready to send (ns), over the last `size`
+    frames: what the emulated ESCs add to a round trip (a bare echo's is the floor)."""
+
+    def __init__(self, size: int = 1 << 16):
+        self._ns = np.zeros(size, dtype=np.int64)
+        self._count = 0
+
+    def record(self, ns: int) -> None:
+        self._ns[self._count % self._ns.size] = ns
+        self._count += 1
+
+    def summary(self) -> dict:
+        """{"answer_p50_us", "answer_p99_us", "answer_max_us"} over the frames kept (empty if none)."""
+        kept = self._ns[: min(self._count, self._ns.size)] / 1e3
+        if not kept.size:
+            return {}
+        p50, p99 = np.percentile(kept, [50, 99])
+        return {"answer_p50_us": float(p50), "answer_p99_us": float(p99), "answer_max_us": float(kept.max())}
 
 
 class EthercatServer:
@@ -148,6 +179,7 @@ class EthercatServer:
         self._stamp = bytearray(TIMESPEC.size)
         self._frames = FrameWait(self.sock, spin_us * 1e-6)
         self._last_arrival_s = 0.0
+        self.answer_times = AnswerTimes()
 
     @property
     def stats(self):
@@ -157,6 +189,7 @@ class EthercatServer:
         """Answer the frames waiting on the socket (at most `limit`), without blocking."""
         served = 0
         view = memoryview(self._buf)
+        polled_at_s, self._frames.polled_at_s = self._frames.polled_at_s, None
         while served < limit:
             try:
                 n = self.sock.recv_into(self._buf)
@@ -175,12 +208,20 @@ class EthercatServer:
                     )
                 time.sleep(0.01)
                 break
+            read_ns = time.perf_counter_ns()
+            # A frame a poll saw arrive: its arrival is known to the poll's µs without the ioctl
+            # (3 µs a frame on the 2-core VM, on the round trip).
+            if served == 0 and polled_at_s is not None:
+                arrival_s = polled_at_s
+            else:
+                arrival_s = self._arrival_s()
             served += 1
-            self._last_arrival_s = arrival_s = self._arrival_s()
+            self._last_arrival_s = arrival_s
             reply = self.chain.handle_frame(view[:n], arrival_s=arrival_s)
             if reply is not None and self.chain.reply_delay_s:
                 self._delayed.append((time.monotonic() + self.chain.reply_delay_s, reply))
             elif reply is not None:
+                self.answer_times.record(time.perf_counter_ns() - read_ns)
                 try:
                     self.sock.send(reply)
                 except OSError as error:  # e.g. the peer end went down
@@ -263,6 +304,7 @@ class EthercatServer:
         return {
             **chain.stats,
             **{k: sum(v) for k, v in chain.sync_counters().items()},
+            **self.answer_times.summary(),
             "cpu_s": time.process_time() - cpu_start_s,  # what serving cost, spin included
         }
 
