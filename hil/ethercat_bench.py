@@ -19,6 +19,8 @@ the same window is measured too (result["echo_spinning"], ratios "rtt_over_spinn
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 
 import numpy as np
@@ -62,8 +64,6 @@ def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.nd
 
 def _rt_section(rt_priority: int | None):
     """SCHED_FIFO for the measuring thread while the bench runs (root), undone after."""
-    import contextlib
-    import os
 
     @contextlib.contextmanager
     def section():
@@ -176,15 +176,10 @@ def bench_echo(
     }
 
 
-def echo_veth(
-    master_if: str,
-    emulator_if: str,
-    frame_bytes: int,
-    seconds: float,
-    rt_priority: int | None,
-    spin_us: float = 0.0,
-):
-    """bench_echo against an echo process on `emulator_if` (spawned, like the emulator's server)."""
+@contextlib.contextmanager
+def echo_process(emulator_if: str, rt_priority: int | None, spin_us: float = 0.0):
+    """An echo process on `emulator_if` (echo_server_main, spawned like the emulator's server) for
+    the with-block; → a dict that gets its answer times once it has stopped."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
@@ -197,16 +192,14 @@ def echo_veth(
         args=(emulator_if, stop, ready, rt_priority, spin_us, 0.001, sender),
     )
     process.start()
+    answers: dict = {}
     try:
         if not ready.wait(30):
             raise RuntimeError(f"echo process did not come up on {emulator_if}")
-        result = bench_echo(
-            master_if, frame_bytes, seconds, rt_priority=None if rt_priority is None else rt_priority - 1
-        )
+        yield answers
         stop.set()
         if receiver.poll(5):
-            result.update(receiver.recv())
-        return result
+            answers.update(receiver.recv())
     finally:
         stop.set()
         process.join(5)
@@ -214,10 +207,69 @@ def echo_veth(
             process.terminate()
 
 
-def bench_lrw(
-    ifname: str, n_drives: int, seconds: float, period_s: float = 0.001, rt_priority: int | None = None
+def echo_veth(
+    master_if: str,
+    emulator_if: str,
+    frame_bytes: int,
+    seconds: float,
+    rt_priority: int | None,
+    spin_us: float = 0.0,
+):
+    """bench_echo against an echo process on `emulator_if`."""
+    with echo_process(emulator_if, rt_priority, spin_us) as answers:
+        result = bench_echo(
+            master_if, frame_bytes, seconds, rt_priority=None if rt_priority is None else rt_priority - 1
+        )
+    return {**result, **answers}
+
+
+def bench_master_echo(
+    link, emulator_if: str, seconds: float, rt_priority: int | None, spin_us: float
 ) -> dict:
-    """`rt_priority`: run the measuring thread at SCHED_FIFO (hilbase.rt.prepare_realtime, root)."""
+    """The floor with the master itself: pysoem's LRW (send_processdata to the end of
+    receive_processdata, as bench_lrw's round trip) bounced by an echo on `emulator_if` once the
+    emulator has stopped, the link still open. The echo's reply is the frame as sent, so its
+    working counter is 0: a working-counter miss for pysoem, counted in "lost" only when no frame
+    came back (receive_processdata's -1)."""
+    master = link.master
+    n_max = int(seconds / 0.001) + 1
+    frame_us = np.empty(n_max)
+    frames = lost = 0
+
+    def exchange():
+        nonlocal frames, lost
+        sent_ns = time.monotonic_ns()
+        master.send_processdata(release_gil=link.release_gil)
+        wkc = master.receive_processdata(link.receive_timeout_us, release_gil=link.release_gil)
+        if frames < n_max:
+            frame_us[frames] = (time.monotonic_ns() - sent_ns) / 1e3
+            frames += 1
+        lost += wkc < 0
+
+    with echo_process(emulator_if, rt_priority, spin_us) as answers:
+        _paced(seconds, 0.001, exchange)
+    f = frame_us[:frames]
+    return {
+        "cycles": frames,
+        "rtt_p50_us": float(np.percentile(f, 50)) if frames else None,
+        "rtt_p99_us": float(np.percentile(f, 99)) if frames else None,
+        "rtt_max_us": float(f.max()) if frames else None,
+        "lost": lost,
+        "spin_us": spin_us,
+        **answers,
+    }
+
+
+def bench_lrw(
+    ifname: str,
+    n_drives: int,
+    seconds: float,
+    period_s: float = 0.001,
+    rt_priority: int | None = None,
+    then=None,
+) -> dict:
+    """`rt_priority`: run the measuring thread at SCHED_FIFO (hilbase.rt.prepare_realtime, root).
+    `then(link)`: called after the bench with the link still open (bench_master_echo)."""
     from transport.errors import LinkError
     from transport.ethercat_link import EthercatLink
 
@@ -245,6 +297,8 @@ def bench_lrw(
         link.open()
         try:
             r, lateness, overruns, skipped = _paced(seconds, period_s, exchange)
+            if then is not None:
+                then(link)
         finally:
             link.close()
     count = len(r)
@@ -269,22 +323,50 @@ def bench_veth(
     n_drives: int = 6, seconds: float = 5.0, clock: str = "lockstep", rt_priority: int | None = None
 ) -> dict:
     """Create a veth pair and a server process, bench, clean up (root only). `rt_priority`:
-    SCHED_FIFO for the server (at this priority) and the master (one below)."""
+    SCHED_FIFO for the server (at this priority) and the master (one below). Throughout,
+    /dev/cpu_dma_latency is held at 0 when permitted, as `hil run`'s loop holds it ([cycle]
+    dma_latency): an idle CPU then polls instead of halting, and waking the end that waits for a
+    frame costs no exit from the halt (result["cpu_dma_latency_held"])."""
+    from hilbase.rt import hold_dma_latency
+
+    dma_fd = hold_dma_latency()
+    try:
+        result = _bench_veth(n_drives, seconds, clock, rt_priority)
+    finally:
+        if dma_fd is not None:
+            os.close(dma_fd)
+    result["cpu_dma_latency_held"] = dma_fd is not None
+    return result
+
+
+def _bench_veth(n_drives: int, seconds: float, clock: str, rt_priority: int | None) -> dict:
     from drive_emulator.ethercat.server import default_spin_us
     from drive_emulator.ethercat.testing import VethBus
 
+    spin_us = default_spin_us(clock, rt_priority)
+    stats: dict = {}
+    master_echo: dict = {}
+
+    def floor_with_the_master(link) -> None:
+        # The emulator stops; the same master, socket and frame against an echo that polls as the
+        # server did: the floor of this very round trip, wake-ups of both ends included.
+        stats.update(bus.stop() or {})
+        master_echo.update(bench_master_echo(link, bus.emulator_if, seconds, rt_priority, spin_us))
+
     with VethBus(n_drives=n_drives, clock=clock, rt_priority=rt_priority) as bus:
         result = bench_lrw(
-            bus.master_if, n_drives, seconds, rt_priority=None if rt_priority is None else rt_priority - 1
+            bus.master_if,
+            n_drives,
+            seconds,
+            rt_priority=None if rt_priority is None else rt_priority - 1,
+            then=floor_with_the_master,
         )
-        stats = bus.stop() or {}
         # The floor on the same pair: the LRW's frame (Ethernet + EtherCAT headers, one datagram
         # with every drive's outputs and inputs) bounced by a bare echo, as long as the LRW bench.
         lrw_frame_bytes = 14 + 2 + 10 + n_drives * (pdo.RXPDO.itemsize + pdo.TXPDO.itemsize) + 2
         echo = echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority)
         # The same echo polling in the server's spin window: the floor without the wake-up that the
         # sleeping echo pays and the server (in real time) no longer does.
-        spin_us = default_spin_us(clock, rt_priority)
         spinning = (
             echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority, spin_us)
             if spin_us
@@ -298,6 +380,9 @@ def bench_veth(
     if spinning is not None:
         result["rtt_over_spinning_echo_p50"] = _ratio(result["rtt_p50_us"], spinning["rtt_p50_us"])
         result["rtt_over_spinning_echo_p99"] = _ratio(result["rtt_p99_us"], spinning["rtt_p99_us"])
+    result["master_echo"] = master_echo
+    result["rtt_over_master_echo_p50"] = _ratio(result["rtt_p50_us"], master_echo.get("rtt_p50_us"))
+    result["rtt_over_master_echo_p99"] = _ratio(result["rtt_p99_us"], master_echo.get("rtt_p99_us"))
     result["clock"] = clock
     result["rt_priority"] = rt_priority
     result["server"] = {
@@ -334,11 +419,21 @@ def format_result(e: dict) -> str:
         f"WKC errors {e['wkc_errors']}"
     )
     floors = (
-        ("echo", "floor, bare raw-socket echo of the same frame on the same pair", "rtt_over_echo"),
+        (
+            "echo",
+            "floor, bare raw-socket echo of the same frame on the same pair (160 bytes)",
+            "rtt_over_echo",
+        ),
         (
             "echo_spinning",
             f"the same echo polling in the server's {e.get('spin_us', 0):.0f} µs spin window",
             "rtt_over_spinning_echo",
+        ),
+        (
+            "master_echo",
+            "the LRW's own master (pysoem, its socket and frame) against the echo"
+            + (" polling in the same window" if e.get("spin_us") else ""),
+            "rtt_over_master_echo",
         ),
     )
     server = e.get("server", {})
@@ -351,7 +446,7 @@ def format_result(e: dict) -> str:
         echo = e.get(key)
         if echo and echo.get("rtt_p50_us") is not None:
             line += (
-                f"\n{title} ({echo['frame_bytes']} bytes): p50 {echo['rtt_p50_us']:.1f} µs, "
+                f"\n{title}: p50 {echo['rtt_p50_us']:.1f} µs, "
                 f"p99 {echo['rtt_p99_us']:.1f} µs, max {echo['rtt_max_us']:.0f} µs ({echo['lost']} lost); "
                 f"LRW ÷ it: p50 {e[ratio + '_p50']:.2f}×, p99 {e[ratio + '_p99']:.2f}×"
             )

@@ -313,6 +313,11 @@ def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pai
     server = result["server"]
     assert 0 < server["answer_p50_us"] <= server["answer_p99_us"]
     assert 0 < echo["answer_p50_us"] < server["answer_p50_us"]
+    # and the LRW's own master (pysoem, its socket, its frame) against the echo, the emulator stopped
+    master_echo = result["master_echo"]
+    assert master_echo["cycles"] > 100 and master_echo["lost"] < 10
+    assert result["rtt_over_master_echo_p50"] == result["rtt_p50_us"] / master_echo["rtt_p50_us"]
+    assert result["cpu_dma_latency_held"]  # root: as hil run's loop holds it
     print("\n" + format_result(result))
 
 
