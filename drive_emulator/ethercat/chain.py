@@ -339,6 +339,13 @@ class EscChain:
         plan = self._frame_plan
         if plan is not None and not self._same_shape(plan, request):
             plan = None
+        if (
+            plan is not None
+            and plan.generation == self._plan_generation
+            and self.faults is None
+            and request != self._last_request
+        ):  # the cyclic frame: its reply at once, the rest after it is sent (finish_frame)
+            return self._answer_planned(plan, request, self.now() if arrival_s is None else arrival_s)
         if plan is not None:  # the same headers as a frame that parsed: the same datagrams
             datagrams = plan.datagrams
         else:
@@ -497,11 +504,30 @@ class EscChain:
                 added += bool(pieces) and answers
         return added, copies, tuple(writes)
 
+    def _answer_planned(self, plan: FramePlan, request: bytes, now: float) -> bytes | None:
+        """handle_frame's path for a planned frame with nothing else to judge (no fault schedule,
+        not a repeat): only what the reply needs before it goes out."""
+        buf = bytearray(request)
+        if plan.clock_reads:  # the reader's DC time is the frame's (the others': _finish_planned)
+            for esc in self.escs:
+                esc.frame_time_s = now
+        self.reply_delay_s = 0.0
+        try:
+            self._answer(plan, buf)
+        except Exception:  # as handle_frame: never let one frame take the server down
+            self.stats["errors"] += 1
+            log.exception("frame processing failed; frame dropped")
+            return None
+        buf[6:12] = fr.REPLY_SRC_MAC
+        reply = bytes(buf)
+        self._deferred = (plan, request, reply, now)
+        self._last_request, self._last_reply, self._last_time = request, reply, now
+        self.stats["replies"] += 1
+        return reply
+
     def _answer(self, plan: FramePlan, buf: bytearray) -> None:
-        """A planned frame's reply: reads into `buf` and working counters (the writes: finish_frame)."""
-        stats = self.stats
-        for key in plan.counters:
-            stats[key] += 1
+        """A planned frame's reply: reads into `buf` and working counters (the writes and the
+        counters of the frame's commands: finish_frame)."""
         for mem, phys, end, s, e in plan.copies:
             buf[s:e] = mem[phys:end]
         for esc, s in plan.clock_reads:  # as Esc.read of 0x0910: the time the frame passes it
@@ -510,10 +536,15 @@ class EscChain:
         for wkc_offset, added in plan.counts:
             (wkc,) = WKC.unpack_from(buf, wkc_offset)
             WKC.pack_into(buf, wkc_offset, (wkc + added) & 0xFFFF)
-        stats["planned_frames"] += 1
 
     def _finish_planned(self, plan: FramePlan, request: bytes, reply: bytes, now: float) -> None:
         """A planned frame's writes, in datagram order, and what the general path does after them."""
+        stats = self.stats
+        for key in plan.counters:
+            stats[key] += 1
+        stats["planned_frames"] += 1
+        for esc in self.escs:  # one arrival time per frame, as handle_frame sets it
+            esc.frame_time_s = now
         fresh = False
         for kind, ops in plan.writes:
             if kind == "logical":
