@@ -819,6 +819,84 @@ def test_planned_frames_answer_and_act_bit_identically_to_walking_them(clock):
         assert a == b, f"state part {part} differs"
 
 
+def _kernel_answer(chain, sock, rx, tx, clock, until_ns):
+    """The server's use of reply_kernel (server._poll_answering): → the kernel's 5-tuple."""
+    from drive_emulator.ethercat.reply_kernel import poll_and_answer
+    from drive_emulator.ethercat.server import NO_REQUEST
+
+    last = chain.last_request
+    last_array = NO_REQUEST if last is None else np.frombuffer(last, dtype=np.uint8)
+    table = chain.reply_table()
+    return poll_and_answer(sock.fileno(), until_ns, rx, tx, clock, last_array, len(last or b""), *table.args)
+
+
+def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python():
+    """reply_kernel answers the cyclic LRW (no DC read) byte for byte as EscChain.handle_frame does,
+    and the chain is in the same state after 60 real-time cycles; a frame of another shape and a
+    repeat of the last one come back read but unanswered, and with no frame it returns at its
+    deadline having polled."""
+    import socket
+    import time
+
+    runs = []
+    for compiled in (False, True):
+        em = make_emulator()
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+        a.setblocking(False)
+        rx, tx = np.zeros(9216, np.uint8), np.zeros(9216, np.uint8)
+        clock = np.zeros(2, np.int64)
+        try:
+            chain = EscChain(em, clock="realtime", watchdog_timeout_s=1.0, now=FakeTime())
+            MiniMaster(chain).bring_to_op()
+            rx_image = pdo.rx_image(N)
+            rx_image["mode"] = cia402.MODE_CST
+            adp, ado = fr.logical_address(0)
+            replies, answered_here = [], 0
+            for k in range(60):
+                rx_image["controlword"] = 0x06 if k < 3 else 0x07 if k < 6 else 0x0F
+                rx_image["target_torque"] = (np.arange(N) + 1) * 10 * (k % 7)
+                frame = fr.build_frame([(Cmd.LRW, k & 0xFF, adp, ado, rx_image.tobytes() + bytes(15 * N))])
+                chain.finish_frame()
+                if compiled and chain.reply_table() is not None:
+                    b.send(frame)
+                    n, answered, _polls, read_ns, ready_ns = _kernel_answer(
+                        chain, a, rx, tx, clock, time.monotonic_ns() + 10**9
+                    )
+                    assert n == len(frame) and bytes(rx[:n]) == frame and answered
+                    assert read_ns <= ready_ns
+                    reply = b.recv(9216)
+                    chain.took_reply(frame, reply, chain.now())
+                    answered_here += 1
+                else:
+                    reply = chain.handle_frame(frame)
+                replies.append(reply)
+                chain.finish_frame()
+                chain.now.t += 0.001
+                chain.step_plant()
+                chain.poll()
+            if compiled:
+                assert answered_here == 59  # all but the first, whose plan it makes
+                b.send(frame)  # a repeat: the chain's last reply, not the kernel's
+                n, answered, *_ = _kernel_answer(chain, a, rx, tx, clock, time.monotonic_ns() + 10**9)
+                assert n == len(frame) and not answered
+                other = fr.build_frame([(Cmd.LRD, 1, adp, ado, bytes(8))])
+                b.send(other)
+                n, answered, *_ = _kernel_answer(chain, a, rx, tx, clock, time.monotonic_ns() + 10**9)
+                assert (n, answered, bytes(rx[:n])) == (len(other), False, other)
+                t0 = time.monotonic_ns()
+                n, answered, polls, read_ns, _ = _kernel_answer(chain, a, rx, tx, clock, t0 + 2_000_000)
+                assert (n, answered) == (0, False) and polls > 10 and read_ns >= t0 + 2_000_000
+            runs.append((replies, _esc_state(chain)))
+        finally:
+            a.close()
+            b.close()
+            em.close()
+    (python_replies, python_state), (kernel_replies, kernel_state) = runs
+    assert [k for k, (x, y) in enumerate(zip(python_replies, kernel_replies)) if x != y] == []
+    for part, (x, y) in enumerate(zip(python_state, kernel_state)):
+        assert x == y, f"state part {part} differs"
+
+
 def test_ethercat_lockstep_pairs_the_observer_one_cycle_later():
     """The ESC answers with the inputs of the period before the frame's outputs act (chain.py): one
     cycle more than ZeroMQ lockstep, as many as a pipelined real-time cycle."""

@@ -64,6 +64,7 @@ from drive_emulator.ethercat.device import (
 )
 from drive_emulator.ethercat.esc import MEM_SIZE, OP, PREOP, PROCESS_RAM, REG_DC_SYSTIME, SAFEOP, Esc
 from drive_emulator.ethercat.frame import Cmd
+from drive_emulator.ethercat.reply_kernel import ReplyTable
 from drive_emulator.ethercat.sii import build_sii
 from drive_emulator.objects import ObjectDictionary
 from transport import pdo
@@ -99,6 +100,7 @@ class FramePlan:
     # deferred, in datagram order: ("logical", ((esc, ((sm, phys, end, start, stop), ...)), ...)) or
     # ("dc", ((esc, start, stop, from_reply), ...)): the DC time write of the ESCs the FRMW passes
     writes: tuple
+    table: ReplyTable | None = None  # the plan as arrays for the compiled reply (reply_table)
 
 
 class EscChain:
@@ -167,6 +169,7 @@ class EscChain:
         self._plans: dict[tuple[int, int], tuple[list, list]] = {}
         self._plan_generation = 0
         self._frame_plan: FramePlan | None = None  # the last process-data frame's (one shape at a time)
+        self._memories: tuple | None = None  # uint8 views of the ESCs' memories (reply_table)
         self._deferred: tuple | None = None  # (plan, request, reply, arrival): its writes, for finish_frame
         self._step_due = False  # lockstep: a plant step owed for the outputs of the last frame
         self._outputs_due = False  # realtime: the last frame's outputs still to hand to the drives
@@ -520,10 +523,61 @@ class EscChain:
             return None
         buf[6:12] = fr.REPLY_SRC_MAC
         reply = bytes(buf)
+        self.answered(plan, request, reply, now)
+        return reply
+
+    def answered(self, plan: FramePlan, request: bytes, reply: bytes, now: float) -> None:
+        """A planned frame's reply is out (here or from reply_kernel): the rest of it is owed to
+        finish_frame, and the reply is the one a repeat of the request gets."""
         self._deferred = (plan, request, reply, now)
         self._last_request, self._last_reply, self._last_time = request, reply, now
         self.stats["replies"] += 1
-        return reply
+
+    @property
+    def last_request(self) -> bytes | None:
+        """The last frame answered (a repeat of it gets the same reply: handle_frame)."""
+        return self._last_request
+
+    def took_reply(self, request: bytes, reply: bytes, now: float) -> None:
+        """reply_kernel answered `request` (arrived at `now`) with `reply`, by the plan in force
+        (reply_table): handle_frame's accounts of it. Call finish_frame before the kernel polls."""
+        self.stats["frames"] += 1
+        self.reply_delay_s = 0.0
+        assert self._frame_plan is not None and self._deferred is None
+        self.answered(self._frame_plan, request, reply, now)
+
+    def reply_table(self) -> ReplyTable | None:
+        """The frame plan in force as arrays for reply_kernel.poll_and_answer; None if there is
+        none, or it reads a DC clock (the time is this object's to compute), or a fault schedule
+        must see every frame (handle_frame)."""
+        plan = self._frame_plan
+        if (
+            plan is None
+            or plan.clock_reads
+            or self.faults is not None
+            or plan.generation != self._plan_generation
+        ):
+            return None
+        if plan.table is None:
+            if self._memories is None:
+                self._memories = tuple(np.frombuffer(esc.mem, dtype=np.uint8) for esc in self.escs)
+            index_of = {id(esc.mem): i for i, esc in enumerate(self.escs)}
+            headers = [
+                (start + i, byte) for start, _end, expected in plan.headers for i, byte in enumerate(expected)
+            ]
+            plan.table = ReplyTable(
+                length=plan.length,
+                header_at=np.array([at for at, _ in headers], dtype=np.int64),
+                header_bytes=np.array([byte for _, byte in headers], dtype=np.uint8),
+                copies=np.array(
+                    [(index_of[id(mem)], phys, s, e - s) for mem, phys, _end, s, e in plan.copies],
+                    dtype=np.int64,
+                ).reshape(-1, 4),
+                memories=self._memories,
+                counts=np.array(plan.counts, dtype=np.int64).reshape(-1, 2),
+                reply_mac=np.frombuffer(fr.REPLY_SRC_MAC, dtype=np.uint8).copy(),
+            )
+        return plan.table
 
     def _answer(self, plan: FramePlan, buf: bytearray) -> None:
         """A planned frame's reply: reads into `buf` and working counters (the writes and the

@@ -29,11 +29,13 @@ import select
 import socket
 import struct
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from drive_emulator.ethercat.chain import CLOCKS, EscChain
 from drive_emulator.ethercat.frame import ETHERTYPE_ECAT
+from drive_emulator.ethercat.reply_kernel import ReplyTable, poll_and_answer
 
 log = logging.getLogger("hil.ethercat")
 LOCKSTEP_POLL_S = 0.002
@@ -44,6 +46,7 @@ RCVBUF_BYTES = 1 << 20
 # 2-core VM than recvmsg_into with SO_TIMESTAMPNS ancillary data (16 against 22 µs, p50).
 SIOCGSTAMPNS = 0x8907
 TIMESPEC = struct.Struct("<qq")
+NO_REQUEST = np.frombuffer(b"", dtype=np.uint8)  # reply_kernel's "last request" before there is one
 # Real time: around the next cyclic frame (one period after the last) the server polls the socket
 # instead of sleeping in select: a sleeping thread took 40-50 µs to run again after a frame arrived
 # on the 2-core VM, which every frame's round trip paid (README). A window of this width, half of it
@@ -88,6 +91,9 @@ class FrameWait:
         # When a poll of the window saw the frame waiting (monotonic s), None if select woke for
         # it: the frame arrived since the poll before, a few µs at most.
         self.polled_at_s: float | None = None
+        # The polls of the window, until a monotonic time; → whether a frame came. Default: select
+        # with no timeout, in a loop (the server's answers the cyclic frame too: reply_kernel).
+        self.poll_until: Callable[[float], bool] | None = None
 
     def expect(self, due_s: float) -> None:
         """The next frame is due at `due_s` (monotonic s): open the window around it."""
@@ -112,14 +118,19 @@ class FrameWait:
         if now < self._from_s and self.select(self._from_s - now):
             return True
         stop = min(end, self._until_s)
+        if (self.poll_until or self._poll_until)(stop):
+            return True
+        return end > stop and self.select(end - time.monotonic())
+
+    def _poll_until(self, stop_s: float) -> bool:
         empty_polls = 0
-        while (now := time.monotonic()) < stop:
+        while (now := time.monotonic()) < stop_s:
             if self.select(0.0):
                 if empty_polls:  # not already waiting when the polls began
                     self.polled_at_s = now
                 return True
             empty_polls += 1
-        return end > stop and self.select(end - time.monotonic())
+        return False
 
 
 class AnswerTimes:
@@ -180,34 +191,95 @@ class EthercatServer:
         self._frames = FrameWait(self.sock, spin_us * 1e-6)
         self._last_arrival_s = 0.0
         self.answer_times = AnswerTimes()
+        # The window's polls in compiled code, which answers the cyclic frame itself (reply_kernel)
+        self._rx = np.frombuffer(self._buf, dtype=np.uint8)
+        self._txbuf = bytearray(len(self._buf))
+        self._tx = np.frombuffer(self._txbuf, dtype=np.uint8)
+        self._clock = np.zeros(2, dtype=np.int64)
+        self._held: tuple | None = None  # (n, answered, empty polls, read ns, ready ns) of the kernel's frame
+        if spin_us:
+            self._frames.poll_until = self._poll_answering
+            self._compile_reply_kernel()
 
     @property
     def stats(self):
         return self.chain.stats
+
+    def _compile_reply_kernel(self) -> None:
+        """Compile (or load) the kernel for this chain's memories now, not at the first cyclic frame:
+        a compile there would outlast the SM watchdog. fd -1 and a past deadline: one failed recv."""
+        table = ReplyTable(
+            0,
+            np.zeros(0, np.int64),
+            np.zeros(0, np.uint8),
+            np.zeros((0, 4), np.int64),
+            tuple(np.frombuffer(esc.mem, dtype=np.uint8) for esc in self.chain.escs),
+            np.zeros((0, 2), np.int64),
+            np.zeros(6, np.uint8),
+        )
+        poll_and_answer(-1, 0, self._rx, self._tx, self._clock, NO_REQUEST, 0, *table.args)
+
+    def _poll_answering(self, stop_s: float) -> bool:
+        """FrameWait's polls until `stop_s`, in reply_kernel when the chain's frame plan allows it
+        (the frame is then answered there, and _serve_pending takes what it did)."""
+        table = self.chain.reply_table()
+        if table is None:
+            return self._frames._poll_until(stop_s)
+        self.chain.finish_frame()  # nothing may be owed when the kernel answers from the ESCs' memories
+        last = self.chain.last_request
+        held = poll_and_answer(
+            self.sock.fileno(),
+            int(stop_s * 1e9),
+            self._rx,
+            self._tx,
+            self._clock,
+            NO_REQUEST if last is None else np.frombuffer(last, dtype=np.uint8),
+            0 if last is None else len(last),
+            *table.args,
+        )
+        if not held[0]:
+            return False
+        self._held = held
+        return True
 
     def _serve_pending(self, limit: int = 64) -> int:
         """Answer the frames waiting on the socket (at most `limit`), without blocking."""
         served = 0
         view = memoryview(self._buf)
         polled_at_s, self._frames.polled_at_s = self._frames.polled_at_s, None
+        held, self._held = self._held, None
         while served < limit:
-            try:
-                n = self.sock.recv_into(self._buf)
-            except BlockingIOError:
-                break
-            except InterruptedError:
-                continue
-            except OSError as error:  # interface down or gone: count, back off, keep serving
-                self.chain.stats["recv_errors"] += 1
-                if self.chain.stats["recv_errors"] in (1, 10, 100, 1000):
-                    log.warning(
-                        "receive on %s failed (%d times): %s",
-                        self.ifname,
-                        self.chain.stats["recv_errors"],
-                        error,
-                    )
-                time.sleep(0.01)
-                break
+            if held is not None:  # the kernel read it: answered there, or left to the path below
+                n, answered, empty_polls, read_ns, ready_ns = held
+                held = None
+                if empty_polls:  # not already waiting when the polls began: read when it came
+                    polled_at_s = read_ns / 1e9
+                if answered:
+                    served += 1
+                    self._last_arrival_s = polled_at_s if polled_at_s is not None else self._arrival_s()
+                    self.answer_times.record(ready_ns - read_ns)
+                    self.chain.took_reply(bytes(view[:n]), bytes(self._txbuf[:n]), self._last_arrival_s)
+                    self.chain.finish_frame()  # the plant's work once the reply is on the wire
+                    polled_at_s = None
+                    continue
+            else:
+                try:
+                    n = self.sock.recv_into(self._buf)
+                except BlockingIOError:
+                    break
+                except InterruptedError:
+                    continue
+                except OSError as error:  # interface down or gone: count, back off, keep serving
+                    self.chain.stats["recv_errors"] += 1
+                    if self.chain.stats["recv_errors"] in (1, 10, 100, 1000):
+                        log.warning(
+                            "receive on %s failed (%d times): %s",
+                            self.ifname,
+                            self.chain.stats["recv_errors"],
+                            error,
+                        )
+                    time.sleep(0.01)
+                    break
             read_ns = time.perf_counter_ns()
             # A frame a poll saw arrive: its arrival is known to the poll's µs without the ioctl
             # (3 µs a frame on the 2-core VM, on the round trip).
