@@ -17,6 +17,9 @@ Clocks:
   the SM watchdogs are judged, so a stall of the server itself is not blamed on the master. Drives
   with SYNC0 active act at their SYNC0 events (chain.sync0_events), which the loop also wakes for,
   again after reading what is queued.
+In the real-time spin window the polls run in compiled code (reply_kernel.py), which answers the
+cyclic frame itself when the chain's plan allows (no DC clock read, no fault schedule): the reply
+is on the wire before Python runs again, and the chain takes the rest of the frame after it.
 Injected faults (faults.py) reach the chain; a delayed reply is held here until it is due.
 """
 
