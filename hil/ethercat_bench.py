@@ -14,7 +14,11 @@ echo process (raw socket, the frame sent straight back) at the emulator's priori
 master side a raw socket sending a frame of the LRW's length on the same 1 kHz pacing
 (bench_echo). result["rtt_over_echo_p50"] / ["rtt_over_echo_p99"] are the ratios. In real time the
 server polls in a window around the next frame (server.REALTIME_SPIN_US); the same echo polling in
-the same window is measured too (result["echo_spinning"], ratios "rtt_over_spinning_echo_*").
+the same window is measured too (result["echo_spinning"], ratios "rtt_over_spinning_echo_*"). And
+the LRW's own master against that echo, its link still open when the emulator stops
+(bench_master_echo: result["master_echo"], ratios "rtt_over_master_echo_*"). Beside the round
+trips, what each far end takes from a frame read to its reply ready to send (server.AnswerTimes:
+result["server"]["answer_p50_us"], the echoes' "answer_p50_us").
 """
 
 from __future__ import annotations
