@@ -32,8 +32,8 @@ coarse grid of ``cost_samples`` points over one period. A few random starts are 
 ones refined with L-BFGS-B (finite-difference gradient; a refinement stops when the best cond has
 improved by < 0.1 % over ``stall_iterations`` iterations — cond is a min-max of singular values, so
 its minimum sits on a kink where L-BFGS line searches stall), within a budget of cost evaluations
-(the same result however fast the machine, for the same BLAS kernels) and, if given, of wall-clock time (a result that then depends on
-the machine's speed: meta["stopped_by"] == "time").
+(the same result however fast the machine, for the same BLAS kernels) and, if given, of wall-clock
+time (a result that then depends on the machine's speed: meta["stopped_by"] == "time").
 """
 
 from __future__ import annotations

@@ -308,11 +308,12 @@ def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pai
         assert result["rtt_over_spinning_echo_p50"] == result["rtt_p50_us"] / spinning["rtt_p50_us"]
     else:
         assert result["spin_us"] == 0.0 and spinning is None
-    # What each end adds, from a frame read to its reply ready to send: the ESCs parse, answer and
-    # count; the echo only sets the reply's MAC.
+    # What each end adds, from a frame read to its reply ready to send (the ESCs' cyclic frame in
+    # compiled code, as fast as the echo's: both are only bounded by the round trip they are in).
     server = result["server"]
     assert 0 < server["answer_p50_us"] <= server["answer_p99_us"]
-    assert 0 < echo["answer_p50_us"] < server["answer_p50_us"]
+    assert server["answer_p50_us"] < result["rtt_p50_us"]
+    assert 0 < echo["answer_p50_us"] < echo["rtt_p50_us"]
     # and the LRW's own master (pysoem, its socket, its frame) against the echo, the emulator stopped
     master_echo = result["master_echo"]
     assert master_echo["cycles"] > 100 and master_echo["lost"] < 10

@@ -121,11 +121,12 @@ class FrameWait:
         if now < self._from_s and self.select(self._from_s - now):
             return True
         stop = min(end, self._until_s)
-        if (self.poll_until or self._poll_until)(stop):
+        if (self.poll_until or self.select_polls)(stop):
             return True
         return end > stop and self.select(end - time.monotonic())
 
-    def _poll_until(self, stop_s: float) -> bool:
+    def select_polls(self, stop_s: float) -> bool:
+        """The window's default polls: select with no timeout until `stop_s`; → whether a frame came."""
         empty_polls = 0
         while (now := time.monotonic()) < stop_s:
             if self.select(0.0):
@@ -227,7 +228,7 @@ class EthercatServer:
         (the frame is then answered there, and _serve_pending takes what it did)."""
         table = self.chain.reply_table()
         if table is None:
-            return self._frames._poll_until(stop_s)
+            return self._frames.select_polls(stop_s)
         self.chain.finish_frame()  # nothing may be owed when the kernel answers from the ESCs' memories
         last = self.chain.last_request
         held = poll_and_answer(
