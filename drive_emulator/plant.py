@@ -32,6 +32,7 @@ import pybullet as p
 
 from drive_emulator import kernels
 from drive_emulator.joint import FlexibleJointParameters, FlexibleJoints, substeps_for
+from drive_emulator.pybullet_step import TorqueStep
 from hilbase.urdf import movable_joints, sanitized_urdf
 from transport import pdo
 
@@ -186,6 +187,8 @@ class Plant:
         ]
         self._n_dofs = len(movable)
         self._dof_columns = [movable.index(index) for index in self.joint_indices]
+        # None where pybullet's client handle is not found: the Python functions step it (_step_torque)
+        self.compiled_step = TorqueStep.attach(self.client, self.body, self.joint_indices)
 
         c = self.client
         damping = (
@@ -378,18 +381,25 @@ class Plant:
             else self._no_qdd
         )
         kernels.rigid_torque(self._rigid, net_torque_nm, qdd, self._has_armature)
+        self._step_torque(self._tau)
+
+    def _step_torque(self, torque_nm: np.ndarray) -> None:
+        """These joint torques for one stepSimulation, then the joint states read."""
+        if self.compiled_step is not None:
+            self.compiled_step(torque_nm, self._state)
+            return
         p.setJointMotorControlArray(
             self.body,
             self.joint_indices,
             p.TORQUE_CONTROL,
-            forces=self._tau.tolist(),
+            forces=torque_nm.tolist(),
             physicsClientId=self.client,
         )
         p.stepSimulation(physicsClientId=self.client)
         self.read_state()
 
     def _step_flexible(self, command_nm: np.ndarray, friction_nm: np.ndarray) -> None:
-        joints, c, body, indices = self.joints, self.client, self.body, self.joint_indices
+        joints = self.joints
         assert joints is not None
         joints.hold(
             command_nm,
@@ -399,12 +409,7 @@ class Plant:
         for _ in range(self.substeps):
             # The gear torque of the sub-step's start drives the motor (joints.advance) and the link
             # (PyBullet, whose step is the same symplectic Euler).
-            gear = joints.advance(self._state)
-            p.setJointMotorControlArray(
-                body, indices, p.TORQUE_CONTROL, forces=gear.tolist(), physicsClientId=c
-            )
-            p.stepSimulation(physicsClientId=c)
-            self.read_state()
+            self._step_torque(joints.advance(self._state))
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:
         """The plant's inverse dynamics: PyBullet's, plus the armature it emulates (for tests)."""

@@ -162,3 +162,45 @@ def test_seven_joint_arms_run_through_the_emulator(robot, robot_config_path, mak
         assert (
             abs(p.getJointState(emulator.plant.body, index, physicsClientId=emulator.plant.client)[0]) < 1e-3
         )
+
+
+@pytest.mark.parametrize("drives", ["drives.toml", "drives_flexible.toml", "panda"])
+def test_the_compiled_torque_step_is_pybullets_own_bit_for_bit(
+    drives, arm6_drives_path, robot_config_path, monkeypatch
+):
+    """drive_emulator/pybullet_step.py against the Python functions it replaces, on the rigid arm6
+    (armature, 3.2 kg, noise), the flexible arm6 (sub-steps) and the Panda (its fingers' position
+    motors held beside the torques): 300 cycles of enable, random torques, and drive 0's quick stop,
+    shutdown (its brake engaged) and re-enable. Every tx image and the plant's state bit for bit. It can fail: a torque on the wrong DOF index, or q and q̇ swapped, changes them."""
+    from test_emulator import rx_sequence
+
+    from drive_emulator import plant as plant_module
+    from drive_emulator.emulator import DriveEmulator
+
+    if drives == "panda":
+        config = load_emulator_config(robot_config_path("panda", payload_kg=0.5))
+    else:
+        config = load_emulator_config(arm6_drives_path.parent / drives, payload_mass_kg=3.2)
+    n = len(config.drives)
+    home = np.array([0.0, -0.6, -1.0, 0.0, 1.6, 0.0]) if n == 6 else None
+
+    def run(compiled: bool):
+        if not compiled:
+            monkeypatch.setattr(plant_module.TorqueStep, "attach", classmethod(lambda cls, *args: None))
+        emulator = DriveEmulator(config, initial_q=home)
+        try:
+            assert (emulator.plant.compiled_step is not None) == compiled
+            tx, state = [], []
+            for rx in rx_sequence(n, 300, seed=7):
+                tx.append(emulator.exchange(rx).tobytes())
+                state.append(np.concatenate([emulator.plant.q, emulator.plant.qd]))
+            return tx, np.array(state)
+        finally:
+            emulator.close()
+            monkeypatch.undo()
+
+    compiled_tx, compiled_state = run(True)
+    python_tx, python_state = run(False)
+    assert compiled_tx == python_tx
+    assert np.array_equal(compiled_state, python_state)
+    assert np.abs(compiled_state[-1] - compiled_state[0]).max() > 1e-3  # the arm moved
