@@ -191,10 +191,13 @@ class FlexibleJoints:
         """One sub-step from the link state (rows q, q̇ of one (2, n) array): returns the gear torque
         for the link (a view, overwritten by the next sub-step), and advances the current loop and
         the motor side by h against that same torque (symplectic Euler, as PyBullet steps the link)."""
-        kernels.flexible_substep(
-            self.buffer, link_state, self.h, self.has_hysteresis, self.voltage_limited, self._brake
-        )
+        kernels.flexible_substep(self.buffer, link_state, self.h, *self.substep_flags)
         return self.gear_torque_nm
+
+    @property
+    def substep_flags(self) -> tuple[bool, bool, bool]:
+        """kernels.flexible_substep's flags: hysteresis, the voltage limit, a brake held."""
+        return self.has_hysteresis, self.voltage_limited, self._brake
 
     def substep(
         self,

@@ -406,9 +406,12 @@ class Plant:
             friction_nm,
             np.where(self._braked, self._brake_force, 0.0) if self._any_braked else None,
         )
+        # Each sub-step's gear torque, from its start, drives the motor (joints.advance) and the link
+        # (PyBullet, whose step is the same symplectic Euler).
+        if self.compiled_step is not None:
+            self.compiled_step.flexible_period(joints, self.substeps, self._state)
+            return
         for _ in range(self.substeps):
-            # The gear torque of the sub-step's start drives the motor (joints.advance) and the link
-            # (PyBullet, whose step is the same symplectic Euler).
             self._step_torque(joints.advance(self._state))
 
     def inverse_dynamics(self, q, qd, qdd) -> np.ndarray:

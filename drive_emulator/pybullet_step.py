@@ -30,6 +30,8 @@ import numpy as np
 import pybullet
 from numba import types
 
+from drive_emulator import kernels
+
 CONTROL_MODE_TORQUE = 1  # SharedMemoryPublic.h, enum after POSITION_CONTROL
 ACTUAL_STATE_UPDATE_COMPLETED = 21  # SharedMemoryPublic.h, EnumSharedMemoryServerStatus
 STEP_FORWARD_SIMULATION_COMPLETED = 26
@@ -117,6 +119,20 @@ def torque_step(client, body, u_indices, joint_indices, torque_nm, state, sensor
     return 0
 
 
+@numba.njit(cache=True, nogil=True)
+def flexible_period(
+    joints, state, h, hysteresis, voltage_limited, brake, substeps, client, body, u, indices, sensor
+):
+    """Plant._step_flexible's sub-steps: each the joints' sub-step (kernels.flexible_substep, from
+    the link state) and the link's torque step with their gear torque. Returns torque_step's code."""
+    for _ in range(substeps):
+        kernels.flexible_substep(joints, state, h, hysteresis, voltage_limited, brake)
+        failed = torque_step(client, body, u, indices, joints[kernels.J_GEAR], state, sensor)
+        if failed:
+            return failed
+    return 0
+
+
 class TorqueStep:
     """torque_step bound to one client, body and joint list."""
 
@@ -143,6 +159,15 @@ class TorqueStep:
         return cls(handle, body, joint_indices, u_indices)
 
     def __call__(self, torque_nm: np.ndarray, state: np.ndarray) -> None:
-        failed = torque_step(*self.args, torque_nm, state, self.sensor)
+        self._check(torque_step(*self.args, torque_nm, state, self.sensor))
+
+    def flexible_period(self, joints, substeps: int, state: np.ndarray) -> None:
+        """One period of flexible joints (FlexibleJoints, after hold()) in `substeps` sub-steps."""
+        flags = joints.substep_flags
+        self._check(
+            flexible_period(joints.buffer, state, joints.h, *flags, substeps, *self.args, self.sensor)
+        )
+
+    def _check(self, failed: int) -> None:
         if failed:
             raise RuntimeError(f"PyBullet: {self.FAILED[failed]} failed in the compiled torque step")
