@@ -56,7 +56,7 @@ _RX = numba.typeof(pdo.rx_image(1))
 _TX = numba.typeof(pdo.tx_image(1))
 
 
-def _kernel(signature):
+def kernel(signature):
     """An eagerly compiled, cached kernel (fastmath off: see the module doc)."""
     return numba.njit(signature, cache=True, nogil=True, fastmath=False)
 
@@ -68,7 +68,7 @@ def unchecked(kernel):
     return kernel.overloads[kernel.signatures[0]].entry_point
 
 
-@_kernel(boolean(_RX, int32[:, ::1], int64))
+@kernel(boolean(_RX, int32[:, ::1], int64))
 def enqueue(rx, ints, row):
     """The outputs' target + offset (per mille) into the delay line's entry `row`, if their
     controlwords and modes are those the state machines last ran on; else False, nothing written."""
@@ -83,7 +83,7 @@ def enqueue(rx, ints, row):
     return True
 
 
-@_kernel(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]))
+@kernel(int64(_RX, int32[:, ::1], int64, float64[:, ::1], float64[:, ::1]))
 def command(rx, ints, head, f, motor):
     """This cycle's command into the delay line, the one from `delay` cycles ago out: the motor
     torque. Returns the new head; −1, nothing done, when a controlword or mode changed (the state
@@ -101,7 +101,7 @@ def command(rx, ints, head, f, motor):
     return head
 
 
-@_kernel(void(float64[:, ::1], float64[:, ::1]))
+@kernel(void(float64[:, ::1], float64[:, ::1]))
 def friction(f, motor):
     """friction = (fv1·q̇ + fv2·s·q̇·q̇ + fc·s + fo + (stiction·exp(−b·b) + μ·|τ_motor|)·s
     + ripple·sin(k·q + φ)) · released, summed left to right, with s = tanh(q̇/v_stribeck) and
@@ -121,7 +121,7 @@ def friction(f, motor):
         f[NET_TORQUE, j] = f[MOTOR_TORQUE, j] - f[FRICTION, j]
 
 
-@_kernel(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], float64[:, ::1], int64, int64))
+@kernel(int64(_TX, float64[:, ::1], float64[:, ::1], float64[::1], float64[:, ::1], int64, int64))
 def sample(tx, f, motor, torque_actual_nm, noise, noise_row, flags):
     """Position, velocity and torque actual into the TxPDO: counts = q·cpr (+ glitch), velocity =
     q̇·cpr, torque = τ_actual / (N·m/‰), each + std·z where noisy, rounded half to even; position
@@ -157,7 +157,7 @@ def sample(tx, f, motor, torque_actual_nm, noise, noise_row, flags):
     return over
 
 
-@_kernel(void(float64[:, ::1], float64[::1], float64[::1], boolean))
+@kernel(void(float64[:, ::1], float64[::1], float64[::1], boolean))
 def rigid_torque(buf, net, qdd, armature):
     """PyBullet's torque into the TAU row: τ − Ia∘q̈ (if `armature`) from the net torque τ, 0 on a
     braked joint (its brake motor holds it)."""
@@ -180,7 +180,7 @@ J_ALPHA, J_KT_FACTOR, J_V_GAIN, J_V_SPEED, J_V_BUS, J_H_OVER_INERTIA = 18, 19, 2
 J_ROWS = 24
 
 
-@_kernel(float64(float64, float64, float64, float64, float64, float64))
+@kernel(float64(float64, float64, float64, float64, float64, float64))
 def spring_torque(phi, k1, dk2, dk3, phi1, phi2):
     """The catalogue's curve: K1·|φ| plus each later segment's change of slope beyond its knee
     (three slopes, two knees), odd in φ."""
@@ -194,7 +194,7 @@ def spring_torque(phi, k1, dk2, dk3, phi1, phi2):
 spring_torques = np.vectorize(spring_torque, otypes=[np.float64])
 
 
-@_kernel(void(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean))
+@kernel(void(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean))
 def flexible_substep(j, link, h, hysteresis, voltage_limited, brake):
     """One sub-step of every flexible joint (joint.py, FlexibleJoints.substep) from the link state
     (rows q, q̇): the gear torque into J_GEAR, the current loop and the motor side advanced by h."""

@@ -25,10 +25,9 @@ import struct
 from pathlib import Path
 
 import llvmlite.binding
-import numba
 import numpy as np
 import pybullet
-from numba import types
+from numba import boolean, float64, intc, types, uintp
 
 from drive_emulator import kernels
 
@@ -37,7 +36,7 @@ ACTUAL_STATE_UPDATE_COMPLETED = 21  # SharedMemoryPublic.h, EnumSharedMemoryServ
 STEP_FORWARD_SIMULATION_COMPLETED = 26
 SENSOR_DOUBLES = 9  # struct b3JointSensorState: position, velocity, reaction wrench [6], motor torque
 
-_handle, _int, _double = types.uintp, types.intc, types.float64
+_handle, _int, _double = uintp, intc, float64
 _C_FUNCTIONS = {
     "b3JointControlCommandInit2": _handle(_handle, _int, _int),
     "b3JointControlSetDesiredForceTorque": _int(_handle, _int, _double),
@@ -97,7 +96,12 @@ _state_init = _c["b3RequestActualStateCommandInit"]
 _joint_state = _c["b3GetJointState"]
 
 
-@numba.njit(cache=True, nogil=True)
+# Signatures explicit: both compile (or load from numba's cache) at import, not at a first step that
+# a real-time run could not wait for.
+_BINDING = (uintp, intc, intc[::1], intc[::1])  # TorqueStep.args: client handle, body, DOF indices, joints
+
+
+@kernels.kernel(intc(*_BINDING, float64[::1], float64[:, ::1], float64[::1]))
 def torque_step(client, body, u_indices, joint_indices, torque_nm, state, sensor):
     """setJointMotorControlArray(TORQUE_CONTROL), stepSimulation, getJointStates, as pybullet.c makes
     them; q and q̇ into rows 0 and 1 of `state`. Returns 0, or which call failed (1 step, 2 state
@@ -119,7 +123,9 @@ def torque_step(client, body, u_indices, joint_indices, torque_nm, state, sensor
     return 0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernels.kernel(
+    intc(float64[:, ::1], float64[:, ::1], float64, boolean, boolean, boolean, intc, *_BINDING, float64[::1])
+)
 def flexible_period(
     joints, state, h, hysteresis, voltage_limited, brake, substeps, client, body, u, indices, sensor
 ):
