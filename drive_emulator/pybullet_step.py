@@ -22,6 +22,7 @@ from __future__ import annotations
 import ctypes
 import mmap
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import llvmlite.binding
@@ -72,16 +73,20 @@ def _elf_symbol_values(path: Path, names: set[str]) -> dict[str, int]:
         return found
 
 
-def _bind() -> tuple[ctypes.CFUNCTYPE | None, str]:
+def _address(function) -> int:
+    return ctypes.cast(function, ctypes.c_void_p).value or 0
+
+
+def _bind() -> tuple[Callable[[int], int | None] | None, str]:
     """Register the C functions with numba's linker; pybullet's getPhysicsClient, or why not."""
     path = Path(pybullet.__file__)
     library = ctypes.CDLL(str(path))  # the module pybullet loaded (the same file, the same handle)
     for name in _C_FUNCTIONS:
-        llvmlite.binding.add_symbol(name, ctypes.cast(getattr(library, name), ctypes.c_void_p).value)
+        llvmlite.binding.add_symbol(name, _address(getattr(library, name)))
     values = _elf_symbol_values(path, {"getPhysicsClient", "b3GetStatusType"})
     if len(values) < 2:
         return None, f"{path.name} has no symbol table with getPhysicsClient"
-    load_bias = ctypes.cast(library.b3GetStatusType, ctypes.c_void_p).value - values["b3GetStatusType"]
+    load_bias = _address(library.b3GetStatusType) - values["b3GetStatusType"]
     return ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.c_int)(load_bias + values["getPhysicsClient"]), ""
 
 

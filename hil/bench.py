@@ -914,8 +914,16 @@ def _run_bench(
         "floor_sums_us": floor_sums,
         "ratios": ratios,
         "cpu_dma_latency_held": dma_held,
+        # "compiled", or why the plant steps through pybullet's Python functions (pybullet_step.py)
+        "plant_torque_step": _plant_torque_step(),
         "machine": {"cpus": os.cpu_count(), "load_avg_1min_at_end": os.getloadavg()[0]},
     }
+
+
+def _plant_torque_step() -> str:
+    from drive_emulator import pybullet_step
+
+    return pybullet_step.UNAVAILABLE or "compiled"
 
 
 def _live_summary(rt: dict, rt_live: dict) -> dict:

@@ -74,6 +74,7 @@ def test_hil_bench_json_has_the_documented_keys():
     else:
         assert "cyclictest" in r["cyclictest_note"]
     assert set(r["lockstep_x_realtime"]) == {"inprocess", "zmq", "shm", "shm_no_spin", "shm_before_step"}
+    assert r["plant_torque_step"] == "compiled"  # the pinned pybullet's symbol table has the handle
     assert set(r["floors_us"]) == {"pinocchio_crba_rnea", "pybullet_step_read", "zmq_echo", "shm_echo"}
     assert all(_number(st["p50"]) and st["p50"] > 0 for st in r["floors_us"].values())
     ratio_keys = ("controller_step_ppc_stdo", "emulator_step", "shm_exchange", "lockstep_cycle_shm")

@@ -3,6 +3,9 @@ for arm6 and for the 7-joint Panda and iiwa from pybullet_data (nothing assumes 
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pinocchio as pin
 import pybullet as p
@@ -204,3 +207,20 @@ def test_the_compiled_torque_step_is_pybullets_own_bit_for_bit(
     assert compiled_tx == python_tx
     assert np.array_equal(compiled_state, python_state)
     assert np.abs(compiled_state[-1] - compiled_state[0]).max() > 1e-3  # the arm moved
+
+
+def test_the_torque_step_finds_pybullets_client_or_says_it_cannot(tmp_path, arm6_drives_path, request):
+    """The handle comes from pybullet's own getPhysicsClient: a client id pybullet does not know
+    gets None (the plant then uses the Python functions); a file that is not ELF, or an ELF file
+    without the symbol, has no address to give."""
+    from drive_emulator import pybullet_step
+
+    assert pybullet_step.UNAVAILABLE == ""
+    plant = make_plant(load_emulator_config(arm6_drives_path), Payload(), request)
+    assert plant.compiled_step is not None
+    assert pybullet_step.TorqueStep.attach(plant.client + 17, plant.body, plant.joint_indices) is None
+    not_elf = tmp_path / "not.so"
+    not_elf.write_bytes(b"MZ" + bytes(200))
+    assert pybullet_step._elf_symbol_values(not_elf, {"getPhysicsClient"}) == {}
+    python = Path(sys.executable).resolve()
+    assert pybullet_step._elf_symbol_values(python, {"getPhysicsClient"}) == {}
