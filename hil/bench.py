@@ -950,14 +950,32 @@ def _quotient(a, b):
 
 
 def ethercat_bench(
-    seconds: float = 10.0, n_drives: int = 6, clock: str = "realtime", rt_priority: int | None = 80
+    seconds: float = 10.0,
+    n_drives: int = 6,
+    clock: str = "realtime",
+    rt_priority: int | None = 80,
+    scenario: Scenario | None = None,
+    esi_path=None,
 ) -> dict:
-    """LRW round trip on a veth pair hil creates and removes (root): hil/ethercat_bench.py."""
+    """LRW round trip on a veth pair hil creates and removes (root): hil/ethercat_bench.py. With a
+    scenario whose [transport].bus names a bus description, the master brings that bus up (its
+    mapping, its DC) and the drives are as many as it has; `esi_path` describes the emulated ESCs."""
     from hil.ethercat_bench import bench_veth
 
     if os.geteuid() != 0:
         raise PermissionError("hil bench --transport ethercat needs root (veth pair, raw sockets)")
-    return bench_veth(n_drives, seconds, clock, rt_priority)
+    bus = None
+    if scenario is not None and scenario.section("transport").get("bus"):
+        from transport.bus import load_bus
+
+        table = scenario.section("transport")
+
+        bus = load_bus(scenario.resolve(table["bus"]), round(scenario.period_s * 1e9))
+        n_drives = len(bus.drives)
+    result = bench_veth(n_drives, seconds, clock, rt_priority, esi_path, bus)
+    result["bus"] = None if bus is None else str(bus.source)
+    result["esi"] = None if esi_path is None else str(esi_path)
+    return result
 
 
 def _fmt_ratio(value) -> str:

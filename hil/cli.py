@@ -435,7 +435,12 @@ def cmd_bench(args) -> int:
 
     if args.transport == "ethercat":
         with _StdoutToStderr():
-            result = {"ethercat": bench.ethercat_bench(args.seconds, clock=args.ethercat_clock)}
+            scenario = load_scenario(args.config) if args.config else None
+            result = {
+                "ethercat": bench.ethercat_bench(
+                    args.seconds, clock=args.ethercat_clock, scenario=scenario, esi_path=args.esi
+                )
+            }
         if args.json:
             print(json.dumps(result))
             return 0
@@ -920,6 +925,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("lockstep", "realtime"),
         default="realtime",
         help="emulated ESCs' clock for --transport ethercat (default realtime)",
+    )
+    bench_cmd.add_argument(
+        "--esi",
+        metavar="ESI_XML",
+        help="--transport ethercat: the emulated ESCs' device description, as hil emulate --esi "
+        "(e.g. configs/profiles/hil_dc_drive.esi.xml for the DC bus of configs/ethercat_dc.toml; "
+        "with a config whose [transport].bus names a bus, the master brings that bus up)",
     )
     bench_cmd.add_argument(
         "--json",

@@ -31,6 +31,8 @@ import numpy as np
 
 from transport import cia402, pdo
 
+FRMW_BYTES = 10 + 8 + 2  # datagram header, the 64-bit system time, working counter
+
 
 def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.ndarray, int, int]:
     """exchange() on absolute 1/period deadlines (sleep, then spin the last 100 µs); a late
@@ -271,13 +273,15 @@ def bench_lrw(
     period_s: float = 0.001,
     rt_priority: int | None = None,
     then=None,
+    bus=None,
 ) -> dict:
     """`rt_priority`: run the measuring thread at SCHED_FIFO (hilbase.rt.prepare_realtime, root).
-    `then(link)`: called after the bench with the link still open (bench_master_echo)."""
+    `then(link)`: called after the bench with the link still open (bench_master_echo). `bus`: a
+    transport.bus.BusDescription for the link to bring up (mapping, DC), as `hil run` does."""
     from transport.errors import LinkError
     from transport.ethercat_link import EthercatLink
 
-    link = EthercatLink(ifname, n_drives)
+    link = EthercatLink(ifname, n_drives, bus=bus)
     rx = pdo.rx_image(n_drives)
     rx["mode"] = cia402.MODE_CST
     wkc_errors = 0
@@ -309,6 +313,10 @@ def bench_lrw(
     f = frame_us[:frames]
     return {
         "n_drives": n_drives,
+        # SOEM's process-data frame: Ethernet and EtherCAT headers, the LRW (header, data, working
+        # counter), and with DC the FRMW of the reference clock's time
+        "frame_bytes": 14 + 2 + 10 + link.io_map_bytes + 2 + (FRMW_BYTES if link.dc_sync0 else 0),
+        "dc_sync0": link.dc_sync0 is not None,
         "cycles": count,
         "seconds": seconds,
         "rtt_p50_us": float(np.percentile(f, 50)) if frames else None,
@@ -324,10 +332,17 @@ def bench_lrw(
 
 
 def bench_veth(
-    n_drives: int = 6, seconds: float = 5.0, clock: str = "lockstep", rt_priority: int | None = None
+    n_drives: int = 6,
+    seconds: float = 5.0,
+    clock: str = "lockstep",
+    rt_priority: int | None = None,
+    esi_path=None,
+    bus=None,
 ) -> dict:
     """Create a veth pair and a server process, bench, clean up (root only). `rt_priority`:
-    SCHED_FIFO for the server (at this priority) and the master (one below). Throughout,
+    SCHED_FIFO for the server (at this priority) and the master (one below). `esi_path`: the
+    emulated ESCs' device description (`hil emulate --esi`); `bus`: the master's bus description
+    (bench_lrw), so a DC bus is measured with its FRMW, as `hil run` drives it. Throughout,
     /dev/cpu_dma_latency is held at 0 when permitted, as `hil run`'s loop holds it ([cycle]
     dma_latency): an idle CPU then polls instead of halting, and waking the end that waits for a
     frame costs no exit from the halt (result["cpu_dma_latency_held"])."""
@@ -335,7 +350,7 @@ def bench_veth(
 
     dma_fd = hold_dma_latency()
     try:
-        result = _bench_veth(n_drives, seconds, clock, rt_priority)
+        result = _bench_veth(n_drives, seconds, clock, rt_priority, esi_path, bus)
     finally:
         if dma_fd is not None:
             os.close(dma_fd)
@@ -343,7 +358,7 @@ def bench_veth(
     return result
 
 
-def _bench_veth(n_drives: int, seconds: float, clock: str, rt_priority: int | None) -> dict:
+def _bench_veth(n_drives: int, seconds: float, clock: str, rt_priority: int | None, esi_path, bus) -> dict:
     from drive_emulator.ethercat.server import default_spin_us
     from drive_emulator.ethercat.testing import VethBus
 
@@ -354,25 +369,26 @@ def _bench_veth(n_drives: int, seconds: float, clock: str, rt_priority: int | No
     def floor_with_the_master(link) -> None:
         # The emulator stops; the same master, socket and frame against an echo that polls as the
         # server did: the floor of this very round trip, wake-ups of both ends included.
-        stats.update(bus.stop() or {})
-        master_echo.update(bench_master_echo(link, bus.emulator_if, seconds, rt_priority, spin_us))
+        stats.update(veth.stop() or {})
+        master_echo.update(bench_master_echo(link, veth.emulator_if, seconds, rt_priority, spin_us))
 
-    with VethBus(n_drives=n_drives, clock=clock, rt_priority=rt_priority) as bus:
+    with VethBus(n_drives=n_drives, clock=clock, rt_priority=rt_priority, esi_path=esi_path) as veth:
         result = bench_lrw(
-            bus.master_if,
+            veth.master_if,
             n_drives,
             seconds,
             rt_priority=None if rt_priority is None else rt_priority - 1,
             then=floor_with_the_master,
+            bus=bus,
         )
-        # The floor on the same pair: the LRW's frame (Ethernet + EtherCAT headers, one datagram
-        # with every drive's outputs and inputs) bounced by a bare echo, as long as the LRW bench.
-        lrw_frame_bytes = 14 + 2 + 10 + n_drives * (pdo.RXPDO.itemsize + pdo.TXPDO.itemsize) + 2
-        echo = echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority)
+        # The floor on the same pair: a frame of the process-data frame's length bounced by a bare
+        # echo, as long as the LRW bench.
+        lrw_frame_bytes = result["frame_bytes"]
+        echo = echo_veth(veth.master_if, veth.emulator_if, lrw_frame_bytes, seconds, rt_priority)
         # The same echo polling in the server's spin window: the floor without the wake-up that the
         # sleeping echo pays and the server (in real time) no longer does.
         spinning = (
-            echo_veth(bus.master_if, bus.emulator_if, lrw_frame_bytes, seconds, rt_priority, spin_us)
+            echo_veth(veth.master_if, veth.emulator_if, lrw_frame_bytes, seconds, rt_priority, spin_us)
             if spin_us
             else None
         )
@@ -394,6 +410,7 @@ def _bench_veth(n_drives: int, seconds: float, clock: str, rt_priority: int | No
         for k in (
             "frames",
             "planned_frames",
+            "compiled_replies",  # of the planned frames, those reply_kernel answered
             "malformed",
             "duplicates",
             "plant_steps",
@@ -414,7 +431,8 @@ def _ratio(a, b):
 def format_result(e: dict) -> str:
     """The one-line report of bench_veth (hil bench --transport ethercat)."""
     line = (
-        f"EtherCAT LRW, {e['n_drives']} drives on a veth pair, clock {e['clock']}: {e['cycles']} cycles, "
+        f"EtherCAT {'LRW + FRMW (DC)' if e.get('dc_sync0') else 'LRW'}, {e['n_drives']} drives on a veth pair, "
+        f"clock {e['clock']}: {e['cycles']} cycles, "
         f"round trip p50 {e['rtt_p50_us']:.1f} µs, p99 {e['rtt_p99_us']:.1f} µs, max {e['rtt_max_us']:.0f} µs "
         f"(with the process image packed and unpacked: p50 {e['exchange_p50_us']:.1f} µs, "
         f"p99 {e['exchange_p99_us']:.1f} µs); "
@@ -425,7 +443,7 @@ def format_result(e: dict) -> str:
     floors = (
         (
             "echo",
-            "floor, bare raw-socket echo of the same frame on the same pair (160 bytes)",
+            f"floor, bare raw-socket echo of the same frame on the same pair ({e.get('frame_bytes', 160)} bytes)",
             "rtt_over_echo",
         ),
         (

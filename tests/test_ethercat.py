@@ -11,6 +11,7 @@ import os
 import socket
 import struct
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -320,6 +321,26 @@ def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pai
     assert result["rtt_over_master_echo_p50"] == result["rtt_p50_us"] / master_echo["rtt_p50_us"]
     assert result["cpu_dma_latency_held"]  # root: as hil run's loop holds it
     print("\n" + format_result(result))
+
+
+def test_hil_bench_ethercat_measures_a_dc_bus_with_its_frmw():
+    """`hil bench configs/ethercat_dc.toml --transport ethercat --esi <the DC drive>`: the master
+    brings up the scenario's bus (mapping in PRE-OP, SYNC0), so SOEM's frame carries the FRMW of the
+    reference clock's time, and the ESCs answer that frame in compiled code too (reply_kernel)."""
+    from hil.bench import ethercat_bench
+    from hil.config import load_scenario
+    from hil.ethercat_bench import format_result
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    result = ethercat_bench(
+        1.0,
+        scenario=load_scenario(configs / "ethercat_dc.toml"),
+        esi_path=configs / "profiles" / "hil_dc_drive.esi.xml",
+    )
+    assert result["dc_sync0"] and result["bus"].endswith("bus_dc.toml")
+    assert result["frame_bytes"] == 160 + 20 and result["echo"]["frame_bytes"] == 180
+    assert result["cycles"] > 100 and result["wkc_errors"] < result["cycles"] // 10
+    assert "LRW + FRMW (DC)" in format_result(result)
 
 
 def test_emulator_end_in_a_network_namespace():

@@ -431,6 +431,7 @@ class EthercatLink:
             for r, t in zip(self.rx_layouts, self.tx_layouts)
         )
         self.expected_wkc = master.expected_wkc
+        self.io_map_bytes = size  # outputs and inputs: the LRW's data
         self.dc_sync0 = self._read_sync0_grid()
         if master.state_check(_pysoem().SAFEOP_STATE, 50_000) != _pysoem().SAFEOP_STATE:
             self._wait_state(_pysoem().SAFEOP_STATE, self.state_timeout_s, exchange=False)

@@ -542,6 +542,7 @@ class EscChain:
         """reply_kernel answered `request` (arrived at `now`) with `reply`, by the plan in force
         (reply_table): handle_frame's accounts of it. Call finish_frame before the kernel polls."""
         self.stats["frames"] += 1
+        self.stats["compiled_replies"] += 1
         self.reply_delay_s = 0.0
         assert self._frame_plan is not None and self._deferred is None
         self.answered(self._frame_plan, request, reply, now)
