@@ -340,6 +340,9 @@ def test_hil_bench_ethercat_measures_a_dc_bus_with_its_frmw():
     assert result["dc_sync0"] and result["bus"].endswith("bus_dc.toml")
     assert result["frame_bytes"] == 160 + 20 and result["echo"]["frame_bytes"] == 180
     assert result["cycles"] > 100 and result["wkc_errors"] < result["cycles"] // 10
+    server = result["server"]
+    if len(os.sched_getaffinity(0)) >= 2:  # the spin window, where the kernel polls
+        assert server["compiled_replies"] > result["cycles"] // 2, server
     assert "LRW + FRMW (DC)" in format_result(result)
 
 

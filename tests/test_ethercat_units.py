@@ -766,7 +766,9 @@ def _soem_cycles(chain, clock, m: MiniMaster, replies: list, cycles: range) -> N
 
 def _esc_state(chain) -> list:
     """What a frame can change: every ESC's memory and clock, the plant, the counters."""
-    counters = {k: v for k, v in chain.stats.items() if k not in ("frame_plans", "planned_frames")}
+    counters = {
+        k: v for k, v in chain.stats.items() if k not in ("frame_plans", "planned_frames", "compiled_replies")
+    }
     return [
         [bytes(esc.mem) for esc in chain.escs],
         [(esc._clock_correction_ns, esc._wd_last, esc.outputs_fresh) for esc in chain.escs],
@@ -819,24 +821,41 @@ def test_planned_frames_answer_and_act_bit_identically_to_walking_them(clock):
         assert a == b, f"state part {part} differs"
 
 
-def _kernel_answer(chain, sock, rx, tx, clock, until_ns):
-    """The server's use of reply_kernel (server._poll_answering): → the kernel's 5-tuple."""
+def _kernel_answer(chain, sock, rx, tx, clock, until_ns, polled_at_s=None):
+    """The server's use of reply_kernel (server._poll_answering): → the kernel's 5-tuple. The frame
+    is sent before the kernel polls, so its arrival is `polled_at_s` (default: the chain's now)."""
     from drive_emulator.ethercat.reply_kernel import poll_and_answer
     from drive_emulator.ethercat.server import NO_REQUEST
 
     last = chain.last_request
     last_array = NO_REQUEST if last is None else np.frombuffer(last, dtype=np.uint8)
     table = chain.reply_table()
-    return poll_and_answer(sock.fileno(), until_ns, rx, tx, clock, last_array, len(last or b""), *table.args)
+    polled_at_s = chain.now() if polled_at_s is None else polled_at_s
+    return poll_and_answer(
+        sock.fileno(), until_ns, rx, tx, clock, last_array, len(last or b""), polled_at_s, *table.args
+    )
 
 
-def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python():
-    """reply_kernel answers the cyclic LRW (no DC read) byte for byte as EscChain.handle_frame does,
-    and the chain is in the same state after 60 real-time cycles; a frame of another shape and a
-    repeat of the last one come back read but unanswered, and with no frame it returns at its
-    deadline having polled."""
+@pytest.mark.parametrize("dc", [False, True], ids=["lrw", "lrw+frmw"])
+def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python(dc):
+    """reply_kernel answers the cyclic frame byte for byte as EscChain.handle_frame does, and the
+    chain is in the same state after 60 real-time cycles: the LRW alone, and with SOEM's FRMW of the
+    reference clock's DC time (drives on SYNC0; the time the kernel computes is the ESC model's, to
+    the nanosecond). A frame of another shape and a repeat of the last one come back read but
+    unanswered, so does a DC frame whose arrival the server does not know, and with no frame it
+    returns at its deadline having polled."""
     import socket
     import time
+
+    adp, ado = fr.logical_address(0)
+
+    def cyclic_frame(k, idx, rx_image):
+        datagrams = [(Cmd.LRW, idx, adp, ado, rx_image.tobytes() + bytes(15 * N))]
+        if dc:  # what SOEM last knew of the DC time
+            datagrams.append(
+                (Cmd.FRMW, (idx + 1) & 0xFF, 0x1001, 0x0910, struct.pack("<Q", 10**9 + 10**6 * k))
+            )
+        return fr.build_frame(datagrams)
 
     runs = []
     for compiled in (False, True):
@@ -847,15 +866,17 @@ def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python():
         clock = np.zeros(2, np.int64)
         try:
             chain = EscChain(em, clock="realtime", watchdog_timeout_s=1.0, now=FakeTime())
-            MiniMaster(chain).bring_to_op()
+            if dc:
+                _dc_op_master(chain, 1_000_000)
+            else:
+                MiniMaster(chain).bring_to_op()
             rx_image = pdo.rx_image(N)
             rx_image["mode"] = cia402.MODE_CST
-            adp, ado = fr.logical_address(0)
             replies, answered_here = [], 0
             for k in range(60):
                 rx_image["controlword"] = 0x06 if k < 3 else 0x07 if k < 6 else 0x0F
                 rx_image["target_torque"] = (np.arange(N) + 1) * 10 * (k % 7)
-                frame = fr.build_frame([(Cmd.LRW, k & 0xFF, adp, ado, rx_image.tobytes() + bytes(15 * N))])
+                frame = cyclic_frame(k, (2 * k) & 0xFF, rx_image)
                 chain.finish_frame()
                 if compiled and chain.reply_table() is not None:
                     b.send(frame)
@@ -871,11 +892,14 @@ def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python():
                     reply = chain.handle_frame(frame)
                 replies.append(reply)
                 chain.finish_frame()
-                chain.now.t += 0.001
+                chain.now.t += 0.0005
+                if chain.next_sync0_s() <= chain.now.t:
+                    chain.sync0_events()
                 chain.step_plant()
                 chain.poll()
+                chain.now.t += 0.0005
             if compiled:
-                assert answered_here == 59  # all but the first, whose plan it makes
+                assert answered_here == chain.stats["compiled_replies"] == 59  # all but the first (its plan)
                 b.send(frame)  # a repeat: the chain's last reply, not the kernel's
                 n, answered, *_ = _kernel_answer(chain, a, rx, tx, clock, time.monotonic_ns() + 10**9)
                 assert n == len(frame) and not answered
@@ -883,6 +907,12 @@ def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python():
                 b.send(other)
                 n, answered, *_ = _kernel_answer(chain, a, rx, tx, clock, time.monotonic_ns() + 10**9)
                 assert (n, answered, bytes(rx[:n])) == (len(other), False, other)
+                fresh = cyclic_frame(60, 120, rx_image)
+                b.send(fresh)  # already waiting, and no arrival known: a DC frame is Python's
+                n, answered, *_ = _kernel_answer(chain, a, rx, tx, clock, time.monotonic_ns() + 10**9, -1.0)
+                assert (n, answered) == (len(fresh), not dc)
+                if not dc:
+                    b.recv(9216)  # (answered: taken no further, the state below is the 60 cycles')
                 t0 = time.monotonic_ns()
                 n, answered, polls, read_ns, _ = _kernel_answer(chain, a, rx, tx, clock, t0 + 2_000_000)
                 assert (n, answered) == (0, False) and polls > 10 and read_ns >= t0 + 2_000_000
@@ -892,6 +922,7 @@ def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python():
             b.close()
             em.close()
     (python_replies, python_state), (kernel_replies, kernel_state) = runs
+    assert None not in python_replies
     assert [k for k, (x, y) in enumerate(zip(python_replies, kernel_replies)) if x != y] == []
     for part, (x, y) in enumerate(zip(python_state, kernel_state)):
         assert x == y, f"state part {part} differs"

@@ -549,15 +549,10 @@ class EscChain:
 
     def reply_table(self) -> ReplyTable | None:
         """The frame plan in force as arrays for reply_kernel.poll_and_answer; None if there is
-        none, or it reads a DC clock (the time is this object's to compute), or a fault schedule
-        must see every frame (handle_frame)."""
+        none, or a fault schedule must see every frame (handle_frame). A DC clock read takes the
+        reader's clock terms as they are now (Esc.clock_terms)."""
         plan = self._frame_plan
-        if (
-            plan is None
-            or plan.clock_reads
-            or self.faults is not None
-            or plan.generation != self._plan_generation
-        ):
+        if plan is None or self.faults is not None or plan.generation != self._plan_generation:
             return None
         if plan.table is None:
             if self._memories is None:
@@ -578,6 +573,12 @@ class EscChain:
                 counts=np.array(plan.counts, dtype=np.int64).reshape(-1, 2),
                 reply_mac=np.frombuffer(fr.REPLY_SRC_MAC, dtype=np.uint8).copy(),
             )
+            for reader, start in plan.clock_reads:  # one at most (_plan_frame)
+                plan.table.clock_read[:] = (index_of[id(reader.mem)], start)
+        for reader, _ in plan.clock_reads:
+            *model, base_ns = reader.clock_terms()
+            plan.table.clock_model[:] = model
+            plan.table.clock_base_ns[0] = base_ns
         return plan.table
 
     def _answer(self, plan: FramePlan, buf: bytearray) -> None:

@@ -677,12 +677,23 @@ class Esc:
     def _frame_passes_s(self) -> float:
         """When the frame being processed passes this ESC (the chain sets frame_time_s per frame)."""
         t = self.now() if self.frame_time_s is None else self.frame_time_s
-        return t + self.position * PASS_DELAY_NS * 1e-9
+        return t + self.clock_terms()[0]
+
+    def clock_terms(self) -> tuple[float, float, float, int]:
+        """The local clock as (pass_s, t0_s, rate, base_ns): a frame arriving at t passes this ESC
+        at t + pass_s, when its clock reads base_ns + int((t + pass_s − t0_s)·1e9·rate) mod 2**64
+        (reply_kernel evaluates the same on these terms)."""
+        return (
+            self.position * PASS_DELAY_NS * 1e-9,
+            self._clock_t0,
+            1.0 + self.drift_ppm * 1e-6,
+            self._clock_start_ns + self._clock_correction_ns,
+        )
 
     def local_time_ns(self, at_s: float | None = None) -> int:
         t = self._frame_passes_s() if at_s is None else at_s
-        elapsed_ns = (t - self._clock_t0) * 1e9 * (1.0 + self.drift_ppm * 1e-6)
-        return (self._clock_start_ns + int(elapsed_ns) + self._clock_correction_ns) & U64
+        _, t0_s, rate, base_ns = self.clock_terms()
+        return (base_ns + int((t - t0_s) * 1e9 * rate)) & U64
 
     def system_time_ns(self, at_s: float | None = None) -> int:
         (offset,) = struct.unpack_from("<Q", self.mem, REG_DC_OFFSET)

@@ -18,8 +18,9 @@ Clocks:
   with SYNC0 active act at their SYNC0 events (chain.sync0_events), which the loop also wakes for,
   again after reading what is queued.
 In the real-time spin window the polls run in compiled code (reply_kernel.py), which answers the
-cyclic frame itself when the chain's plan allows (no DC clock read, no fault schedule): the reply
-is on the wire before Python runs again, and the chain takes the rest of the frame after it.
+cyclic frame itself when the chain's plan allows (no fault schedule; with a DC clock read when
+the frame's arrival is known): the reply is on the wire before Python runs again, and the chain
+takes the rest of the frame after it.
 Injected faults (faults.py) reach the chain; a delayed reply is held here until it is due.
 """
 
@@ -221,7 +222,7 @@ class EthercatServer:
             np.zeros((0, 2), np.int64),
             np.zeros(6, np.uint8),
         )
-        poll_and_answer(-1, 0, self._rx, self._tx, self._clock, NO_REQUEST, 0, *table.args)
+        poll_and_answer(-1, 0, self._rx, self._tx, self._clock, NO_REQUEST, 0, -1.0, *table.args)
 
     def _poll_answering(self, stop_s: float) -> bool:
         """FrameWait's polls until `stop_s`, in reply_kernel when the chain's frame plan allows it
@@ -239,6 +240,7 @@ class EthercatServer:
             self._clock,
             NO_REQUEST if last is None else np.frombuffer(last, dtype=np.uint8),
             0 if last is None else len(last),
+            -1.0 if self._frames.polled_at_s is None else self._frames.polled_at_s,
             *table.args,
         )
         if not held[0]:
