@@ -104,6 +104,7 @@ def cmd_emulate(args) -> int:
                 watchdog_timeout_s=watchdog_s,
                 install_signal_handlers=True,
                 rt_priority=args.rt_priority,
+                dma_latency=args.clock == "realtime" and not args.no_dma_latency,
                 description=description,
                 layout=layout,
                 estop_line=estop,
@@ -725,6 +726,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="N",
         help="SCHED_FIFO priority for the server loop with --clock realtime or --transport ethercat (root)",
+    )
+    emulate.add_argument(
+        "--no-dma-latency",
+        action="store_true",
+        help="--transport ethercat --clock realtime: do not hold /dev/cpu_dma_latency at 0 while serving "
+        "(held by default: the request is machine-wide, so idle CPUs poll instead of halting and a "
+        "master's round trip is shorter, as hil run's own loop holds it)",
     )
     _add_live_flags(emulate)
     emulate.set_defaults(func=cmd_emulate)

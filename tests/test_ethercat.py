@@ -346,6 +346,16 @@ def test_hil_bench_ethercat_measures_a_dc_bus_with_its_frmw():
     assert "LRW + FRMW (DC)" in format_result(result)
 
 
+def test_a_realtime_server_holds_cpu_dma_latency_and_a_lockstep_one_does_not():
+    """The real-time ESCs hold /dev/cpu_dma_latency at 0 while they serve (machine-wide: a master
+    that does not hold it still gets idle CPUs that poll); in lockstep they leave it alone."""
+    for clock, held in (("realtime", True), ("lockstep", False)):
+        with VethBus(n_drives=1, clock=clock) as bus:
+            fd_dir = Path(f"/proc/{bus.process.pid}/fd")
+            targets = {os.readlink(fd) for fd in fd_dir.iterdir()}
+            assert ("/dev/cpu_dma_latency" in targets) == held, (clock, targets)
+
+
 def test_emulator_end_in_a_network_namespace():
     from drive_emulator.ethercat.veth import list_netns
 

@@ -534,6 +534,11 @@ class EscChain:
         self.stats["replies"] += 1
 
     @property
+    def finish_owed(self) -> bool:
+        """The last frame was a planned one (process data), answered, its writes owed to finish_frame."""
+        return self._deferred is not None
+
+    @property
     def last_request(self) -> bytes | None:
         """The last frame answered (a repeat of it gets the same reply: handle_frame)."""
         return self._last_request

@@ -139,8 +139,10 @@ class FrameWait:
 
 
 class AnswerTimes:
-    """How long each frame took from read to reply ready to send (ns), over the last `size`
-    frames: what the emulated ESCs add to a round trip (a bare echo's is the floor)."""
+    """How long each process-data frame (a planned one) took from read to reply ready to send (ns),
+    over the last `size` of them: what the emulated ESCs add to a cyclic round trip (a bare echo's
+    is the floor). The bring-up's frames are left out: in a short bench they were most of the
+    frames, answered in Python, and made the median."""
 
     def __init__(self, size: int = 1 << 16):
         self._ns = np.zeros(size, dtype=np.int64)
@@ -299,7 +301,8 @@ class EthercatServer:
             if reply is not None and self.chain.reply_delay_s:
                 self._delayed.append((time.monotonic() + self.chain.reply_delay_s, reply))
             elif reply is not None:
-                self.answer_times.record(time.perf_counter_ns() - read_ns)
+                if self.chain.finish_owed:
+                    self.answer_times.record(time.perf_counter_ns() - read_ns)
                 try:
                     self.sock.send(reply)
                 except OSError as error:  # e.g. the peer end went down
@@ -413,6 +416,7 @@ def serve_ethercat(
     estop_line=None,
     faults=None,
     spin_us: float | None = None,
+    dma_latency: bool | None = None,
 ) -> dict:
     """Serve `emulator` on `ifname` until stopped; returns the counters (frames, replies, malformed,
     duplicates, plant_steps, skipped_ticks, watchdog_trips, ...). `description`: the drive profile
@@ -421,7 +425,11 @@ def serve_ethercat(
     e-stop input (anything with is_set()); `spin_us`: the real-time spin window (None:
     default_spin_us, on with `rt_priority`). `ready_event` (optional) is set
     once the socket is bound. The process's garbage collector is frozen and disabled for the loop
-    (hilbase.rt.prepare_realtime); `rt_priority` also asks for SCHED_FIFO at that priority (root)."""
+    (hilbase.rt.prepare_realtime); `rt_priority` also asks for SCHED_FIFO at that priority (root).
+    `dma_latency` (default: in real time) holds /dev/cpu_dma_latency at 0 while serving, as `hil
+    run`'s loop does: the request is machine-wide, so a master that does not hold it (another
+    pysoem program) gets idle CPUs that poll instead of halting, and a round trip half as long on a
+    VM (README: EtherCAT, idle CPUs that poll)."""
     server = EthercatServer(
         emulator,
         ifname,
@@ -437,7 +445,9 @@ def serve_ethercat(
         server.install_signal_handlers()
     from hilbase.rt import format_settings, prepare_realtime, restore
 
-    settings = prepare_realtime(priority=rt_priority)
+    settings = prepare_realtime(
+        priority=rt_priority, dma_latency=clock == "realtime" if dma_latency is None else dma_latency
+    )
     log.info("EtherCAT server real-time settings:\n%s", format_settings(settings))
     try:
         if ready_event is not None:
