@@ -6,7 +6,7 @@ states out, through the PyBullet C API that pybullet's own Python functions call
 
 The three Python calls it replaces (setJointMotorControlArray, stepSimulation, getJointStates)
 cost 5–6 µs a step on top of Bullet's own work: keyword parsing, a b3GetJointInfo copy per joint,
-and two tuples and eight floats per joint read back (README: the plant step in compiled code). The
+and two tuples and eight floats per joint read back (README: The plant's torque step compiled). The
 C calls are those the Python functions make, in the same order, so the physics is bit for bit the
 same (tests/test_plant.py).
 

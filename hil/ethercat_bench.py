@@ -36,7 +36,9 @@ FRMW_BYTES = 10 + 8 + 2  # datagram header, the 64-bit system time, working coun
 
 def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.ndarray, int, int]:
     """exchange() on absolute 1/period deadlines (sleep, then spin the last 100 µs); a late
-    exchange skips the deadlines it overran. → (round trips µs, wake lateness µs, overruns, skipped)."""
+    exchange skips the deadlines it overran. An exchange may return a correction of the next
+    deadline, ns (a DC bus's SYNC0 phase: DcPhaseServo.update, as hil run's loop follows it).
+    → (round trips µs, wake lateness µs, overruns, skipped)."""
     n_max = int(seconds / period_s) + 1
     rtt = np.empty(n_max)
     lateness = np.empty(n_max)
@@ -54,12 +56,12 @@ def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.nd
         while time.monotonic_ns() < deadline:
             pass
         woke = time.monotonic_ns()
-        exchange()
+        correction_ns = exchange()
         done = time.monotonic_ns()
         rtt[count] = (done - woke) / 1e3
         lateness[count] = (woke - deadline) / 1e3
         count += 1
-        deadline += period_ns
+        deadline += period_ns + (correction_ns or 0)
         if done > deadline:
             overruns += 1
             missed = (done - deadline) // period_ns + 1
@@ -278,6 +280,7 @@ def bench_lrw(
     """`rt_priority`: run the measuring thread at SCHED_FIFO (hilbase.rt.prepare_realtime, root).
     `then(link)`: called after the bench with the link still open (bench_master_echo). `bus`: a
     transport.bus.BusDescription for the link to bring up (mapping, DC), as `hil run` does."""
+    from hil.cyclic import sync0_servo
     from transport.errors import LinkError
     from transport.ethercat_link import EthercatLink
 
@@ -288,22 +291,27 @@ def bench_lrw(
     n_max = int(seconds / period_s) + 1
     frame_us = np.empty(n_max)
     frames = 0
+    servo = None  # a DC bus: the frames kept on the SYNC0 grid, as hil run keeps them
 
-    def exchange():
+    def exchange() -> int | None:
         nonlocal wkc_errors, frames
         try:
             link.exchange(rx)
         except LinkError:
             wkc_errors += 1
-        if frames < n_max:
-            frame_us[frames] = link.round_trip_ns / 1e3
-            frames += 1
+            return None
+        finally:
+            if frames < n_max:
+                frame_us[frames] = link.round_trip_ns / 1e3
+                frames += 1
+        return None if servo is None else servo.update(link.dc_time_ns)
 
     # Real-time set-up first: it takes longer than the drives' 100 ms SM watchdog (gc, mlockall),
     # which runs from the first frame in OP (before, every cycle of the bench was a WKC error).
     with _rt_section(rt_priority):
         link.open()
         try:
+            servo = sync0_servo(link, period_s)
             r, lateness, overruns, skipped = _paced(seconds, period_s, exchange)
             if then is not None:
                 then(link)
