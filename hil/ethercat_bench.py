@@ -282,7 +282,7 @@ def bench_lrw(
     transport.bus.BusDescription for the link to bring up (mapping, DC), as `hil run` does."""
     from hil.cyclic import sync0_servo
     from transport.errors import LinkError
-    from transport.ethercat_link import EthercatLink
+    from transport.ethercat_link import EthercatLink, format_sync_errors
 
     link = EthercatLink(ifname, n_drives, bus=bus)
     rx = pdo.rx_image(n_drives)
@@ -291,14 +291,16 @@ def bench_lrw(
     n_max = int(seconds / period_s) + 1
     frame_us = np.empty(n_max)
     frames = 0
+    first_error = None  # the cycle of the first working-counter error
     servo = None  # a DC bus: the frames kept on the SYNC0 grid, as hil run keeps them
 
     def exchange() -> int | None:
-        nonlocal wkc_errors, frames
+        nonlocal wkc_errors, frames, first_error
         try:
             link.exchange(rx)
         except LinkError:
             wkc_errors += 1
+            first_error = frames if first_error is None else first_error
             return None
         finally:
             if frames < n_max:
@@ -336,6 +338,10 @@ def bench_lrw(
         "overruns": overruns,
         "skipped_deadlines": skipped,
         "wkc_errors": wkc_errors,
+        "first_wkc_error_cycle": first_error,
+        # a DC bus: the drives' 0x1C32 counters, read at the end (two SYNC0 events without outputs
+        # within a few cycles, a master stall of a millisecond or two, is a sync error: SAFE-OP)
+        "sync_errors": format_sync_errors(link.sync_errors, every=True) if link.dc_sync0 else None,
     }
 
 
@@ -447,6 +453,12 @@ def format_result(e: dict) -> str:
         f"wake lateness p99 {e['wake_lateness_p99_us']:.1f} µs; 1 kHz overruns {e['overruns']} "
         f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
         f"WKC errors {e['wkc_errors']}"
+        + (
+            f" (the first at cycle {e['first_wkc_error_cycle']})"
+            if e.get("first_wkc_error_cycle") is not None
+            else ""
+        )
+        + (f"; sync error counters (0x1C32): {e['sync_errors']}" if e.get("sync_errors") else "")
     )
     floors = (
         (

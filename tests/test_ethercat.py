@@ -337,7 +337,11 @@ def test_hil_bench_ethercat_measures_a_dc_bus_with_its_frmw():
         scenario=load_scenario(configs / "ethercat_dc.toml"),
         esi_path=configs / "profiles" / "hil_dc_drive.esi.xml",
     )
-    assert result["dc_sync0"] and result["bus"].endswith("bus_dc.toml")
+    assert (
+        result["dc_sync0"]
+        and result["bus"].endswith("bus_dc.toml")
+        and isinstance(result["sync_errors"], str)
+    )
     assert result["frame_bytes"] == 160 + 20 and result["echo"]["frame_bytes"] == 180
     assert result["cycles"] > 100 and result["wkc_errors"] < result["cycles"] // 10
     server = result["server"]
