@@ -290,14 +290,17 @@ def bench_lrw(
     wkc_errors = 0
     n_max = int(seconds / period_s) + 1
     frame_us = np.empty(n_max)
+    frame_good = np.zeros(n_max, dtype=bool)  # its working counter as expected
     frames = 0
     first_error = None  # the cycle of the first working-counter error
     servo = None  # a DC bus: the frames kept on the SYNC0 grid, as hil run keeps them
 
     def exchange() -> int | None:
         nonlocal wkc_errors, frames, first_error
+        good = False
         try:
             link.exchange(rx)
+            good = True
         except LinkError:
             wkc_errors += 1
             first_error = frames if first_error is None else first_error
@@ -305,6 +308,7 @@ def bench_lrw(
         finally:
             if frames < n_max:
                 frame_us[frames] = link.round_trip_ns / 1e3
+                frame_good[frames] = good
                 frames += 1
         return None if servo is None else servo.update(link.dc_time_ns)
 
@@ -315,12 +319,16 @@ def bench_lrw(
         try:
             servo = sync0_servo(link, period_s)
             r, lateness, overruns, skipped = _paced(seconds, period_s, exchange)
+            sync_errors = link.collect_sync_errors() if link.dc_sync0 else None  # while the ESCs serve
             if then is not None:
                 then(link)
         finally:
             link.close()
     count = len(r)
-    f = frame_us[:frames]
+    # The round trip of the cyclic exchange: frames whose working counter was right (a drive out of
+    # OP answers another frame, on another path)
+    f = frame_us[:frames][frame_good[:frames]]
+    frames = f.size
     return {
         "n_drives": n_drives,
         # SOEM's process-data frame: Ethernet and EtherCAT headers, the LRW (header, data, working
@@ -341,7 +349,7 @@ def bench_lrw(
         "first_wkc_error_cycle": first_error,
         # a DC bus: the drives' 0x1C32 counters, read at the end (two SYNC0 events without outputs
         # within a few cycles, a master stall of a millisecond or two, is a sync error: SAFE-OP)
-        "sync_errors": format_sync_errors(link.sync_errors, every=True) if link.dc_sync0 else None,
+        "sync_errors": None if sync_errors is None else format_sync_errors(sync_errors, every=True),
     }
 
 

@@ -199,6 +199,7 @@ class EthercatLink:
         self.dc_lead_ns = bus.lead_ns if bus is not None else 0  # the frame's target before SYNC0
         # per DC drive after close(): {"drive", "joint", "position", counters by name or "error"}
         self.sync_errors: list[dict] = []
+        self._sync_errors_collected = False  # collect_sync_errors ran since open()
         self.late_emergencies: list = []  # pysoem Emergency objects met while reading the counters
         self._emergency_sink: set[int] = set()
 
@@ -227,6 +228,7 @@ class EthercatLink:
         pysoem = _pysoem()
         if self.master is not None:
             raise LinkError("link is open already")
+        self.sync_errors, self._sync_errors_collected = [], False
         _patient_soem(pysoem)
         master = pysoem.Master()
         try:
@@ -803,25 +805,33 @@ class EthercatLink:
             self.al_status_code[:] = 0
 
     # -- shutdown -------------------------------------------------------------------------------
+    def collect_sync_errors(self) -> list[dict]:
+        """The DC drives' sync error counters into `sync_errors` (and returned), the bus taken to
+        SAFE-OP first: the counters take mailbox frames, which would starve the SM watchdog in OP;
+        SAFE-OP has no output watchdog. close() does it unless it was done."""
+        master, pysoem = self.master, _pysoem()
+        try:
+            if master is not None and master.slaves:
+                master.state = pysoem.SAFEOP_STATE
+                master.write_state()
+                master.state_check(pysoem.SAFEOP_STATE, 50_000)
+                self.sync_errors = self.read_sync_errors()
+                self._sync_errors_collected = True
+        except Exception as error:  # the bus may be gone: what was read stands
+            log.warning("%s: reading the sync error counters failed: %s", self.ifname, error)
+        return self.sync_errors
+
     def close(self) -> None:
         master, self.master = self.master, None
         if master is None:
             return
         pysoem = _pysoem()
-        try:
-            if master.slaves and self.dc_sync0 is not None:
-                # SAFE-OP first: the counters take mailbox frames, which would starve the SM
-                # watchdog in OP; SAFE-OP has no output watchdog.
-                master.state = pysoem.SAFEOP_STATE
-                master.write_state()
-                master.state_check(pysoem.SAFEOP_STATE, 50_000)
-                self.master = master
-                try:
-                    self.sync_errors = self.read_sync_errors()
-                finally:
-                    self.master = None
-        except Exception as error:  # the bus may be gone: what was read stands
-            log.warning("%s: reading the sync error counters failed: %s", self.ifname, error)
+        if self.dc_sync0 is not None and not self._sync_errors_collected:
+            self.master = master
+            try:
+                self.collect_sync_errors()
+            finally:
+                self.master = None
         try:
             if master.slaves:
                 master.state = pysoem.INIT_STATE | pysoem.STATE_ACK  # ack: also leaves an error state
