@@ -92,6 +92,17 @@ class DeadlineClock:
         self.started = True
         return self._next
 
+    def continue_grid(self) -> None:
+        """Go on with the grid as it is (its phase, e.g. locked onto SYNC0 by :meth:`adjust`) from
+        the first deadline not yet past; the ticks passed since the last wait are a hand-over to
+        another user of the clock, not an overrun, and are not counted as skipped."""
+        now = self._now()
+        if self._next < now:
+            self._next += (now - self._next + self.period_ns - 1) // self.period_ns * self.period_ns
+        self.ticks = 0
+        self.skipped_total = 0
+        self.started = True
+
     @property
     def next_deadline_ns(self) -> int:
         """Deadline the next :meth:`wait` will target if no overrun happens."""

@@ -349,6 +349,12 @@ def track(
                             fault.args = (f"{fault}; {refusal}",)
                         raise
                     recover(loop, recovery, reaction)
+            shut_down = getattr(session, "shut_down", None)
+            if mode == "realtime" and shut_down is not None:
+                # the frames go on at once, on the loop's grid (DriveSession.shut_down): on a DC bus
+                # the 2-3 ms that finish() and the summary took were two SYNC0 events missed
+                loop.take_answer()
+                shut_down()
         except (DriveFault, LinkError, DeadlineLost, FollowingError, KeyboardInterrupt) as stop:
             stats.stopped_by = _describe(stop)
             if not isinstance(stop, LinkLost) or isinstance(stop, BusLost):
@@ -394,6 +400,15 @@ class _Loop:
         # EtherCAT with SYNC0, real time: the grid follows the reference clock (DcPhaseServo), each
         # frame's phase error kept for the run's summary
         self.dc = sync0_servo(session.link, self.period_s) if self.realtime else None
+        pacing = getattr(session, "pacing", None)
+        # A DC bus: the enable's grid and servo go on, already on SYNC0's phase. A grid of its own
+        # started the loop at any phase and its servo's first step moved it up to a cycle later:
+        # with the hand-over's gap, two SYNC0 events without outputs, a sync error (SAFE-OP) in
+        # 3 of 3 starts on the 2-core VM.
+        self.grid_handed_over = self.dc is not None and pacing is not None and pacing.servo is not None
+        if self.grid_handed_over:
+            self.clock, self.dc = pacing.clock, pacing.servo
+            self.clock.spin_ns = int(opts.spin_us * 1000)
         if self.dc is not None:
             self.dc_phase_ns = np.zeros(steps, dtype=np.int64)
             self.dc_frames = 0
@@ -465,7 +480,10 @@ class _Loop:
         following_limit_sq, error_rad = self.following_limit_rad**2, np.zeros(len(counts_per_rad))
         subtract = np.subtract
         law.reset(divide(tx["position"], counts_per_rad), divide(tx["velocity"], counts_per_rad))
-        if realtime and not self.clock.started:  # resumed after a fault reset: the same grid
+        if realtime and self.grid_handed_over:  # the first cycle after the enable's
+            self.grid_handed_over = False
+            self.clock.continue_grid()
+        elif realtime and not self.clock.started:  # resumed after a fault reset: the same grid
             self.clock.start()
         while self.k < steps:
             # wait
@@ -548,14 +566,18 @@ class _Loop:
             self.dc_phase_ns[self.dc_frames] = dc.phase_error_ns
             self.dc_frames += 1
 
-    def finish(self) -> None:
-        """Take a pending answer (so the session's inputs are the last ones), close the counters."""
+    def take_answer(self) -> None:
+        """Take a pending answer (so the session's inputs are the last ones)."""
         if self.pending:
             self.pending = False
             try:
                 self.session.tx = self.session.link.receive()
             except LinkError:
                 pass  # already leaving; the session's exit handles the link
+
+    def finish(self) -> None:
+        """take_answer(), and close the counters."""
+        self.take_answer()
         self.stats.ticks = self.k
         if self.dc is not None:
             self.stats.dc_phase = dc_phase_summary(

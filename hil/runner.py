@@ -389,6 +389,8 @@ class CyclicBringUp:
     link: Any  # transport.link.Link
     started: bool
     first_loop_link_cycle: int | None
+    pacing: CyclePacing | None = None  # the enable's (real time)
+    shut_down_done = False
     initial_q_rad: np.ndarray | None = None  # where the reference begins ([trajectory].home_q_rad)
     lockstep_answer: str = "after_step"  # what the observer's pairing assumes (CycleOptions)
 
@@ -431,6 +433,8 @@ class CyclicBringUp:
         """Enable every drive; while the brakes open, command hold_torque_nm(q) (e.g. gravity)."""
         self.hold_torque_nm = hold_torque_nm
         self.reset_budget = reset_budget(self.n, self.scenario.faults)  # shared with mid-run resets
+        # kept: on a DC bus the loop goes on with the enable's grid, locked onto SYNC0 (_Loop)
+        self.pacing = self._pacing()
         self.tx = enable_drives(
             self.link,
             self.rx,
@@ -438,7 +442,7 @@ class CyclicBringUp:
             self._hold_permille,
             self.scenario.faults,
             self.reset_budget,
-            wait=self._pacing(),
+            wait=self.pacing,
         )
 
     def _pacing(self):
@@ -603,14 +607,9 @@ class DriveSession(CyclicBringUp):
             self.link.answer_timeout_s = self._bring_up_timeout_s
         try:
             if self.started and self.link.is_open and hasattr(self, "tx"):
-                wait = self._pacing()
+                wait = self._shutdown_pacing()
                 if kind is None:
-                    self.rx["controlword"] = SHUTDOWN  # → Ready to switch on: torque off, brakes on
-                    self.rx["target_torque"] = 0
-                    for _ in range(SHUTDOWN_CYCLES):
-                        if wait is not None:
-                            wait()
-                        self.tx = self.link.exchange(self.rx)
+                    self.shut_down()
                 elif not isinstance(value, LinkLost) or isinstance(value, BusLost):
                     self.tx = stop_drives(
                         self.link,
@@ -623,6 +622,28 @@ class DriveSession(CyclicBringUp):
                     )
         finally:
             self._close()
+
+    def _shutdown_pacing(self):
+        """A DC bus: the loop's grid, still on SYNC0's phase (a new grid's first step would cost
+        two SYNC0 events without outputs, a sync error before the shutdown); else a new one."""
+        dc = self.pacing is not None and self.pacing.servo is not None
+        return self.pacing if dc else self._pacing()
+
+    def shut_down(self) -> None:
+        """The drives to Ready to switch on (torque off, brakes on), once. A real-time loop calls it
+        the cycle after its last (hil/cyclic.py track), before its summary and the undoing of its
+        real-time set-up: a DC drive counts the frames that stop meanwhile (2.7 ms measured on a DC
+        bus, the grid's next two deadlines skipped) as SYNC0 events missed, and faults."""
+        if self.shut_down_done or not (self.started and self.link.is_open and hasattr(self, "tx")):
+            return
+        self.shut_down_done = True
+        wait = self._shutdown_pacing()
+        self.rx["controlword"] = SHUTDOWN
+        self.rx["target_torque"] = 0
+        for _ in range(SHUTDOWN_CYCLES):
+            if wait is not None:
+                wait()
+            self.tx = self.link.exchange(self.rx)
 
     def _close(self) -> None:
         self.link.close()

@@ -177,6 +177,26 @@ def test_adjust_moves_the_grid() -> None:
     assert clk.wait().deadline_ns == first - 300 + P  # the grid moved, not one deadline
 
 
+def test_continue_grid_keeps_the_phase_and_counts_no_skip() -> None:
+    """A hand-over (the enable's grid to the loop, on a DC bus): the next deadline is the first of
+    the same grid not yet past, at the phase adjust() gave it; the ticks passed are not skipped."""
+    ft, clk = make()
+    first = clk.start()
+    clk.adjust(-300)
+    clk.wait()
+    ft.work(3 * P + 1000)  # the hand-over took three periods and a µs
+    clk.continue_grid()
+    info = clk.wait()
+    assert info.deadline_ns == first - 300 + 4 * P  # on the grid, the first deadline not yet past
+    assert info.skipped == 0 and clk.skipped_total == 0
+    assert clk.wait().deadline_ns == first - 300 + 5 * P
+    ft2, fresh = make()
+    fresh.start()
+    fresh.wait()
+    ft2.work(3 * P + 1000)
+    assert fresh.wait().skipped == 3  # without it: an overrun, counted
+
+
 def _dc_run(drift_ppm: float, cycles: int, follow: bool, jitter_ns: int = 0, seed: int = 1) -> np.ndarray:
     """The pipelined loop against a synthetic reference clock: wake at the deadline, take the DC
     time the previous frame brought back, correct the clock, work, send. DC time = an arbitrary
