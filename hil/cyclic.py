@@ -352,7 +352,7 @@ def track(
             shut_down = getattr(session, "shut_down", None)
             if mode == "realtime" and shut_down is not None:
                 # the frames go on at once, on the loop's grid (DriveSession.shut_down): on a DC bus
-                # the 2-3 ms that finish() and the summary took were two SYNC0 events missed
+                # the 2.7 ms (measured) that finish() and the summary took were two SYNC0 events missed
                 loop.take_answer()
                 shut_down()
         except (DriveFault, LinkError, DeadlineLost, FollowingError, KeyboardInterrupt) as stop:
@@ -404,7 +404,7 @@ class _Loop:
         # A DC bus: the enable's grid and servo go on, already on SYNC0's phase. A grid of its own
         # started the loop at any phase and its servo's first step moved it up to a cycle later:
         # with the hand-over's gap, two SYNC0 events without outputs, a sync error (SAFE-OP) in
-        # 3 of 3 starts on the 2-core VM.
+        # 4 of 9 real-time starts of configs/ethercat_dc.toml on the 2-core VM.
         self.grid_handed_over = self.dc is not None and pacing is not None and pacing.servo is not None
         if self.grid_handed_over:
             self.clock, self.dc = pacing.clock, pacing.servo

@@ -607,7 +607,6 @@ class DriveSession(CyclicBringUp):
             self.link.answer_timeout_s = self._bring_up_timeout_s
         try:
             if self.started and self.link.is_open and hasattr(self, "tx"):
-                wait = self._shutdown_pacing()
                 if kind is None:
                     self.shut_down()
                 elif not isinstance(value, LinkLost) or isinstance(value, BusLost):
@@ -618,7 +617,7 @@ class DriveSession(CyclicBringUp):
                         self.scaling,
                         self.scenario.faults.reaction,
                         self.scenario.cycle.max_missed_frames,
-                        wait,
+                        self._shutdown_pacing(),
                     )
         finally:
             self._close()

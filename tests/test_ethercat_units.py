@@ -752,16 +752,23 @@ def _soem_cycles(chain, clock, m: MiniMaster, replies: list, cycles: range) -> N
             ]
         )
         replies.append(chain.handle_frame(frame))
-        chain.finish_frame()
         if clock == "realtime":
-            chain.now.t += 0.0005
-            if chain.next_sync0_s() <= chain.now.t:
-                chain.sync0_events()
-            chain.step_plant()
-            chain.poll()
-            chain.now.t += 0.0005
+            _realtime_period_after_a_frame(chain)
         else:
+            chain.finish_frame()
             chain.now.t += 0.001
+
+
+def _realtime_period_after_a_frame(chain) -> None:
+    """What the real-time server does after a frame's reply: its writes (finish_frame), then half a
+    period on, the SYNC0 events due and the plant's tick, then the rest of the period."""
+    chain.finish_frame()
+    chain.now.t += 0.0005
+    if chain.next_sync0_s() <= chain.now.t:
+        chain.sync0_events()
+    chain.step_plant()
+    chain.poll()
+    chain.now.t += 0.0005
 
 
 def _esc_state(chain) -> list:
@@ -891,13 +898,7 @@ def test_the_compiled_reply_answers_and_acts_as_the_planned_frame_in_python(dc):
                 else:
                     reply = chain.handle_frame(frame)
                 replies.append(reply)
-                chain.finish_frame()
-                chain.now.t += 0.0005
-                if chain.next_sync0_s() <= chain.now.t:
-                    chain.sync0_events()
-                chain.step_plant()
-                chain.poll()
-                chain.now.t += 0.0005
+                _realtime_period_after_a_frame(chain)
             if compiled:
                 assert answered_here == chain.stats["compiled_replies"] == 59  # all but the first (its plan)
                 b.send(frame)  # a repeat: the chain's last reply, not the kernel's
