@@ -51,6 +51,7 @@ import os
 import tempfile
 import time
 import zipfile
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -354,6 +355,27 @@ def _track(kin: _Kin, oMd: pin.SE3, q_guess: np.ndarray, k: int, tau: float):
 
 
 def _approach(q_home, q_target, table: dict, h: float, n: int):
+    return run_steps(_approach_steps(q_home, q_target, table, h, n))
+
+
+def run_steps(steps: Generator[None, None, Any]) -> Any:
+    """Run a computation made of steps (a generator that yields between them) to its end; its
+    return value."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+# What a step of a steppable computation does before it yields: a few hundred µs each on the 2-core
+# VM with mlockall (fresh pages are faulted in at once): ruckig's samples cost 3 µs each, a copied
+# row of the reference 0.05 µs.
+APPROACH_SAMPLES_PER_STEP = 100
+ROWS_PER_STEP = 2000
+
+
+def _approach_steps(q_home, q_target, table: dict, h: float, n: int):
     inp = InputParameter(n)
     inp.current_position = list(map(float, q_home))
     inp.current_velocity = [0.0] * n
@@ -369,6 +391,7 @@ def _approach(q_home, q_target, table: dict, h: float, n: int):
     res = Ruckig(n, h).calculate(inp, traj)
     if res not in (Result.Working, Result.Finished):
         raise ConfigError(f"ruckig could not compute the approach move: {res}")
+    yield
     n_steps = int(round(traj.duration / h))
     if abs(n_steps * h - traj.duration) > 1e-9:  # fall back: extend to the next sample
         n_steps = int(math.ceil(traj.duration / h - 1e-9))
@@ -378,6 +401,8 @@ def _approach(q_home, q_target, table: dict, h: float, n: int):
     for k in range(n_steps):
         p, v, a = traj.at_time(k * h)
         q[k], qd[k], qdd[k] = p, v, a
+        if k % APPROACH_SAMPLES_PER_STEP == APPROACH_SAMPLES_PER_STEP - 1:
+            yield
     q[n_steps], qd[n_steps], qdd[n_steps] = q_target, 0.0, 0.0  # exactly at rest on target
     return q, qd, qdd, float(traj.duration)
 
@@ -604,27 +629,40 @@ def rerun_reference(reference: Reference, q_from, table: dict) -> Reference:
 
     Run again from its start rather than joined where it stopped: the tracking errors of the rerun
     curve are then those of a whole curve, comparable with an undisturbed run's."""
+    return run_steps(rerun_reference_steps(reference, q_from, table))
+
+
+def rerun_reference_steps(reference: Reference, q_from, table: dict) -> Generator[None, None, Reference]:
+    """:func:`rerun_reference` in steps of a few hundred µs (:func:`run_steps`): about 6 ms in all
+    for the default scenario, which a master of drives synchronised on SYNC0 computes between its
+    cycles (a sync error after two events without a frame)."""
     h, n = reference.period_s, reference.n_joints
     start = reference.curve_start_index
     q_c0 = reference.q_rad[start]
-    qa, qda, qdda, t_app = _approach(np.asarray(q_from, dtype=float), q_c0, table, h, n)
+    qa, qda, qdda, t_app = yield from _approach_steps(np.asarray(q_from, dtype=float), q_c0, table, h, n)
     n_app = qa.shape[0] - 1
     k_curve = n_app + (start - reference.approach_end_index)  # the original's settle samples
-    curve = slice(start, None)
     n_total = k_curve + (reference.n_samples - start)
-    q_all = np.empty((n_total, n))
-    qd_all = np.zeros((n_total, n))
-    qdd_all = np.zeros((n_total, n))
+    arrays = []
+    for columns in (n, n, n, 3):
+        arrays.append(np.empty((n_total, columns)))
+        yield
+    q_all, qd_all, qdd_all, position = arrays
     q_all[:n_app], qd_all[:n_app], qdd_all[:n_app] = qa[:n_app], qda[:n_app], qdda[:n_app]
     q_all[n_app:k_curve] = q_c0
-    q_all[k_curve:], qd_all[k_curve:], qdd_all[k_curve:] = (
-        reference.q_rad[curve],
-        reference.qd_rad_s[curve],
-        reference.qdd_rad_s2[curve],
-    )
-    position = np.full((n_total, 3), np.nan)  # no FK for the re-approach (plots only)
+    qd_all[n_app:k_curve] = qdd_all[n_app:k_curve] = 0.0
+    position[:n_app] = np.nan  # no FK for the re-approach (plots only)
     position[n_app:k_curve] = reference.position_m[start]
-    position[k_curve:] = reference.position_m[curve]
+    for row in range(k_curve, n_total, ROWS_PER_STEP):  # the whole curve again
+        rows = slice(row, min(row + ROWS_PER_STEP, n_total))
+        source = slice(start + rows.start - k_curve, start + rows.stop - k_curve)
+        q_all[rows], qd_all[rows], qdd_all[rows] = (
+            reference.q_rad[source],
+            reference.qd_rad_s[source],
+            reference.qdd_rad_s2[source],
+        )
+        position[rows] = reference.position_m[source]
+        yield
     return Reference(
         t_s=np.arange(n_total) * h,
         q_rad=q_all,

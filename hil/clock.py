@@ -10,9 +10,13 @@ SynchronousClock do it):
   the deadline (hybrid wait: a sleep alone wakes tens of µs late — cyclictest's p50 is 23 µs on
   the 2-core VM of the README's "The 1 ms cycle" — and the spin tail brings the loop's p50 lateness
   to 0.1 µs there; spin costs ``spin_ns/period`` of a core, keep it short).
-* Overrun: if, when ``wait()`` is called, ``now`` is already past the pending deadline, the missed
-  ticks are skipped and counted (``skipped``/``skipped_total``) and the clock waits for the first
-  grid tick at or after ``now``. Missed ticks are never caught up in a burst.
+* Overrun: if, when ``wait()`` is called, ``now`` is already past the pending deadline, the cycle
+  runs at once for the last grid tick passed (late by less than a period); the ticks before it are
+  skipped and counted (``skipped``/``skipped_total``). One cycle for all the ticks passed, never a
+  burst. Not cyclictest's rule (it waits for the next tick): on an EtherCAT bus with distributed
+  clocks the frame sent at once still reaches the SYNC0 event ahead, which a frame sent a period
+  later misses; a drive faults on the second such miss (0x10F1:02, the SSC's counter: +3 a miss,
+  limit 4), so waiting turned one stall of over a period into a sync error.
 * ``lateness_ns = woke_ns - deadline_ns`` (cyclictest definition of latency).
 * ``adjust(ns)`` moves the grid (the pending deadline and every later one) by ``ns``: the input
   through which :class:`DcPhaseServo` makes the loop follow an EtherCAT reference clock.
@@ -46,7 +50,7 @@ class WakeInfo:
 
 
 class DeadlineClock:
-    """Periodic clock on an absolute deadline grid with skip-ahead on overrun.
+    """Periodic clock on an absolute deadline grid; after an overrun, the last tick passed runs late.
 
     ``now_ns`` and ``sleep_s`` are injectable so tests can drive a fake time source.
     """
@@ -93,12 +97,13 @@ class DeadlineClock:
         return self._next
 
     def continue_grid(self) -> None:
-        """Go on with the grid as it is (its phase, e.g. locked onto SYNC0 by :meth:`adjust`) from
-        the first deadline not yet past; the ticks passed since the last wait are a hand-over to
+        """Go on with the grid as it is (its phase, e.g. locked onto SYNC0 by :meth:`adjust`): the
+        next :meth:`wait` is for the pending deadline or, if that is past, runs at once for the last
+        tick passed, as after an overrun; but the ticks passed since the last wait are a hand-over to
         another user of the clock, not an overrun, and are not counted as skipped."""
         now = self._now()
         if self._next < now:
-            self._next += (now - self._next + self.period_ns - 1) // self.period_ns * self.period_ns
+            self._next += (now - self._next) // self.period_ns * self.period_ns
         self.ticks = 0
         self.skipped_total = 0
         self.started = True
@@ -128,8 +133,8 @@ class DeadlineClock:
         now = now_ns()
         skipped = 0
         if now > deadline:
-            # Overrun: skip every grid tick already in the past (ceil division), no burst.
-            skipped = (now - deadline + period - 1) // period
+            # Overrun: run now for the last tick passed; the ones before it are skipped.
+            skipped = (now - deadline) // period
             deadline += skipped * period
             self.skipped_total += skipped
         # Sleep to (deadline - spin), then spin. Loop because a sleep may return early

@@ -8,8 +8,10 @@ drives. Two clocks (``session.clock`` or the ``clock`` argument; default ``[cycl
   and skipped are 0. /dev/cpu_dma_latency is held at 0 when permitted
   (``[cycle].lockstep_dma_latency``).
 * ``realtime`` — the loop runs on a :class:`hil.clock.DeadlineClock`: deadline k+1 = deadline k +
-  period, a sleep until ``spin_us`` before the deadline, then a spin. Missed ticks are skipped and
-  counted, never caught up in a burst; the reference advances with the deadline grid (a skipped
+  period, a sleep until ``spin_us`` before the deadline, then a spin. After an overrun the cycle
+  runs at once for the last tick passed (late by less than a period: on a DC bus its frame still
+  reaches the SYNC0 event ahead) and the ticks before it are skipped and counted, never caught up
+  in a burst; the reference advances with the deadline grid (a skipped
   tick skips its reference sample: the plant runs on in real time), so ``cycle`` in the log is the
   grid tick index. A machine that does not hold the cycle (more than
   ``[cycle].max_skipped_fraction`` of a ``skip_window_s`` window skipped) ends the run
@@ -51,13 +53,14 @@ import contextlib
 import copy
 import os
 import time
+from collections.abc import Generator
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from controller.cia402_master import DISABLE_VOLTAGE, QUICK_STOP, check_enabled
-from controller.trajectory import ShiftedReference
+from controller.trajectory import ShiftedReference, run_steps
 from hil.clock import DcPhaseServo, DeadlineClock
 from hil.config import CLOCKS, CycleOptions, Scenario
 from hil.console import as_console
@@ -91,9 +94,10 @@ class FaultRecovery(Protocol):
     def refusal(self, tx: np.ndarray) -> str | None:
         """None if the drives' faults in ``tx`` may be reset now; else what to add to the error."""
 
-    def rerun(self, q_rad: np.ndarray):
+    def rerun(self, q_rad: np.ndarray) -> Generator[None, None, Any]:
         """The reference to resume on from the measured pose (at rest), its sample 0 the first
-        cycle after the re-enable (controller.trajectory.rerun_reference)."""
+        cycle after the re-enable (controller.trajectory.rerun_reference), computed in steps (the
+        generator's return value; :func:`recover` runs a cycle after each)."""
 
     def enable(self, tx: np.ndarray, wait, on_cycle) -> np.ndarray:
         """Fault reset and enable sequence, ``wait()`` pacing and ``on_cycle(tx, missed)`` seeing
@@ -749,7 +753,7 @@ def react(loop: _Loop, reaction: str = "quick_stop") -> None:
     session = loop.session
     if not session.link.is_open:
         return
-    loop.finish()
+    loop.take_answer()  # the counters are closed after the frames (a DC bus: finish() took ~1 ms)
     log_cycle = _held_cycle_logger(loop)
     wait = loop.clock.wait if loop.clock is not None else None
     session.tx = stop_drives(
@@ -796,15 +800,15 @@ def _held_cycle_logger(loop: _Loop):
 def recover(loop: _Loop, recovery: FaultRecovery, reaction: str = "quick_stop") -> None:
     """A drive fault the policy allows to reset, mid-run: the reaction to every drive (quick stop,
     then disable: every brake holds), the resume reference computed from the measured pose while
-    the brakes hold (a few ms without a frame, inside any watchdog), the fault reset and the enable
-    sequence of every drive, then the loop goes on with that reference from the next grid tick.
-    Every cycle is logged. A fault that recurs beyond the bound raises DriveFault from the enable."""
+    the brakes hold (:func:`_held_while`), the fault reset and the enable sequence of every drive,
+    then the loop goes on with that reference from the next grid tick. Every cycle is logged. A
+    fault that recurs beyond the bound raises DriveFault from the enable."""
     session = loop.session
     react(loop, reaction)
     if not session.link.is_open:
         raise LinkLost("the link closed during the fault reaction")
     counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
-    rerun = recovery.rerun(session.tx["position"] / counts_per_rad)
+    rerun = _held_while(loop, recovery.rerun(session.tx["position"] / counts_per_rad))
     wait = loop.clock.wait if loop.clock is not None else None
     session.tx = recovery.enable(session.tx, wait, _held_cycle_logger(loop))
     loop.stats.fault_resets += 1
@@ -816,3 +820,33 @@ def recover(loop: _Loop, recovery: FaultRecovery, reaction: str = "quick_stop") 
         f"fault reset {loop.stats.fault_resets}: every drive enabled again; resumed at cycle {loop.k} "
         f"on a re-approach to the curve's start and the curve again ({rerun.n_samples} cycles)"
     )
+
+
+def _held_while(loop: _Loop, steps: Generator[None, None, Any]) -> Any:
+    """Run a computation made of steps (controller.trajectory.run_steps) between cycles that hold
+    the drives as the reaction left them (its last controlword, torque 0), one cycle after each
+    step, on the loop's grid and logged; its return value. Real time only: the resume reference
+    takes ~6 ms, and a drive synchronised on SYNC0 faults after two events without a frame (a sync
+    error: AL SAFE-OP, no reset in the process data). In lockstep the plant waits for the frames;
+    no cycle runs and the log is as without this."""
+    if loop.clock is None:
+        return run_steps(steps)
+    session = loop.session
+    log_cycle = _held_cycle_logger(loop)
+    missed = 0
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+        loop.clock.wait()
+        try:
+            session.tx = session.link.exchange(session.rx)
+            missed = 0
+        except FrameMissed as miss:
+            missed += 1
+            if missed > loop.opts.max_missed_frames:
+                raise BusLost(
+                    f"{missed} consecutive cycles without an answer while holding: {miss}"
+                ) from None
+        log_cycle(session.tx, missed)

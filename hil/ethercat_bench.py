@@ -7,7 +7,8 @@ deadlines against whatever serves the other end of `ifname` (the emulator on a v
 Round trip = from send_processdata() to the end of receive_processdata(), in µs (the frame on the
 wire and in the slaves, as the echo below); the exchange = the same with the process image packed
 and unpacked on the master (EthercatLink.exchange), reported beside it. Overrun = a cycle whose
-exchange ended after the next 1 ms deadline (that deadline is then skipped, not caught up).
+exchange ended after the next 1 ms deadline (the next exchange then goes at once, late, for the last
+deadline passed; the ones before it are skipped: hil/clock.py).
 
 The floor, in the same run and over the same veth pair once the emulator has stopped: a bare
 echo process (raw socket, the frame sent straight back) at the emulator's priority, and on the
@@ -29,45 +30,35 @@ import time
 
 import numpy as np
 
+from hil.clock import DeadlineClock
 from transport import cia402, pdo
 
 FRMW_BYTES = 10 + 8 + 2  # datagram header, the 64-bit system time, working counter
 
 
 def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """exchange() on absolute 1/period deadlines (sleep, then spin the last 100 µs); a late
-    exchange skips the deadlines it overran. An exchange may return a correction of the next
-    deadline, ns (a DC bus's SYNC0 phase: DcPhaseServo.update, as hil run's loop follows it).
+    """exchange() on hil run's clock (hil/clock.py: absolute 1/period deadlines, sleep, then spin the
+    last 100 µs; after a late exchange the next goes at once for the last deadline passed). An
+    exchange may return a correction of the next deadline, ns (a DC bus's SYNC0 phase:
+    DcPhaseServo.update, as hil run's loop follows it).
     → (round trips µs, wake lateness µs, overruns, skipped)."""
     n_max = int(seconds / period_s) + 1
     rtt = np.empty(n_max)
     lateness = np.empty(n_max)
-    overruns = skipped = count = 0
-    period_ns = int(period_s * 1e9)
-    start = time.monotonic_ns()
-    deadline = start + period_ns
-    end = start + int(seconds * 1e9)
-    while count < n_max:
-        now = time.monotonic_ns()
-        if now >= end:
-            break
-        if deadline - now > 150_000:
-            time.sleep((deadline - now - 100_000) / 1e9)
-        while time.monotonic_ns() < deadline:
-            pass
-        woke = time.monotonic_ns()
+    overruns = count = 0
+    clock = DeadlineClock(int(period_s * 1e9), spin_ns=100_000)
+    end = clock.start() - clock.period_ns + int(seconds * 1e9)
+    while count < n_max and time.monotonic_ns() < end:
+        info = clock.wait()
         correction_ns = exchange()
         done = time.monotonic_ns()
-        rtt[count] = (done - woke) / 1e3
-        lateness[count] = (woke - deadline) / 1e3
+        rtt[count] = (done - info.woke_ns) / 1e3
+        lateness[count] = info.lateness_ns / 1e3
         count += 1
-        deadline += period_ns + (correction_ns or 0)
-        if done > deadline:
-            overruns += 1
-            missed = (done - deadline) // period_ns + 1
-            skipped += missed
-            deadline += missed * period_ns
-    return rtt[:count], lateness[:count], overruns, skipped
+        if correction_ns:
+            clock.adjust(correction_ns)
+        overruns += done > clock.next_deadline_ns
+    return rtt[:count], lateness[:count], overruns, clock.skipped_total
 
 
 def _rt_section(rt_priority: int | None):

@@ -17,6 +17,7 @@ import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +27,7 @@ import numpy as np
 from controller.cia402_master import SHUTDOWN, EnableSequence, ResetBudget, reset_refusal
 from controller.laws import make_law
 from controller.model import RigidBodyModel
-from controller.trajectory import Reference, ShiftedReference, build_reference, rerun_reference
+from controller.trajectory import Reference, ShiftedReference, build_reference, rerun_reference_steps
 from hil.clock import DeadlineClock
 from hil.config import FaultOptions, Scenario, transport_kind
 from hil.cyclelog import CycleLogWriter
@@ -473,8 +474,8 @@ class ResetAndResume:
     def refusal(self, tx: np.ndarray) -> str | None:
         return reset_refusal(tx["statusword"], tx["error_code"], self.session.reset_budget)
 
-    def rerun(self, q_rad: np.ndarray) -> Reference:
-        self.resumed = rerun_reference(self.reference, q_rad, self.trajectory)
+    def rerun(self, q_rad: np.ndarray) -> Generator[None, None, Reference]:
+        self.resumed = yield from rerun_reference_steps(self.reference, q_rad, self.trajectory)
         return self.resumed
 
     def enable(self, tx: np.ndarray, wait, on_cycle) -> np.ndarray:
@@ -619,8 +620,16 @@ class DriveSession(CyclicBringUp):
                         self.scenario.cycle.max_missed_frames,
                         self._shutdown_pacing(),
                     )
+                    self._leave_sync0_supervision()
         finally:
             self._close()
+
+    def _leave_sync0_supervision(self) -> None:
+        """After the last frame to drives on SYNC0: the bus to SAFE-OP at once, where their counters
+        are read (EthercatLink.collect_sync_errors). Left in OP, the milliseconds until the link
+        closes were SYNC0 events without outputs: a sync error on every drive after every run."""
+        if getattr(self.link, "dc_sync0", None) is not None:
+            self.link.collect_sync_errors()
 
     def _shutdown_pacing(self):
         """A DC bus: the loop's grid, still on SYNC0's phase (a new grid's first step would cost
@@ -643,6 +652,7 @@ class DriveSession(CyclicBringUp):
             if wait is not None:
                 wait()
             self.tx = self.link.exchange(self.rx)
+        self._leave_sync0_supervision()
 
     def _close(self) -> None:
         self.link.close()

@@ -63,23 +63,27 @@ def test_no_drift_over_a_million_ticks() -> None:
     assert clk.next_deadline_ns == t0 + (n + 1) * P
 
 
-def test_overrun_skips_and_counts_without_burst() -> None:
+def test_overrun_runs_the_last_tick_passed_at_once_and_skips_the_rest() -> None:
     ft, clk = make()
     t0 = ft.t
     clk.start()
     info = clk.wait()
     assert (info.deadline_ns, info.skipped) == (t0 + P, 0)
-    # Work takes 2.5 periods: the deadlines at +2P and +3P are missed -> skipped, wait for +4P.
-    deadlines, skips = [], []
+    # Work takes 2.5 periods: the first wait after it comes at +3.5P, with +2P and +3P passed: +2P
+    # skipped, +3P run at once (0.5P late); then +4P is passed too, and so on.
+    deadlines, skips, lateness = [], [], []
     for _ in range(5):
         ft.work(int(2.5 * P))
         info = clk.wait()
         deadlines.append(info.deadline_ns - t0)
         skips.append(info.skipped)
-        assert info.woke_ns >= info.deadline_ns
-    assert skips == [2] * 5
-    assert deadlines == [4 * P, 7 * P, 10 * P, 13 * P, 16 * P]  # same grid
-    assert clk.skipped_total == 10
+        lateness.append(info.lateness_ns)
+        assert info.woke_ns >= info.deadline_ns and info.lateness_ns < P
+    assert deadlines == [3 * P, 6 * P, 8 * P, 11 * P, 13 * P]  # same grid
+    assert skips == [1, 2, 1, 2, 1]
+    assert lateness == [P // 2, 0, P // 2, 0, P // 2]
+    assert clk.skipped_total == 7
+    assert len(ft.sleeps) == 1  # none of them slept: each ran at once
     # Back to short work: exactly one wake per period, nothing caught up.
     last = info.deadline_ns
     woke = []
@@ -91,7 +95,7 @@ def test_overrun_skips_and_counts_without_burst() -> None:
         last = info.deadline_ns
         woke.append(info.woke_ns)
     assert np.all(np.diff(woke) == P)
-    assert clk.skipped_total == 10
+    assert clk.skipped_total == 7
     assert clk.ticks == 16
 
 
@@ -108,14 +112,17 @@ def test_exact_multiple_overrun_lands_on_tick() -> None:
     assert len(ft.sleeps) == 1  # the second wait did not sleep
 
 
-def test_slightly_late_call_skips_one() -> None:
+def test_slightly_late_call_runs_late_and_skips_none() -> None:
+    """A cycle that ended just after the next deadline: the next one runs at once, 1 ns late (its
+    frame still reaches the SYNC0 event its tick was for), nothing skipped."""
     ft, clk = make()
     t0 = ft.t
     clk.start()
     clk.wait()
     ft.work(P + 1)  # 1 ns past the next deadline
     info = clk.wait()
-    assert info.skipped == 1 and info.deadline_ns == t0 + 3 * P
+    assert (info.skipped, info.deadline_ns, info.lateness_ns) == (0, t0 + 2 * P, 1)
+    assert clk.wait().deadline_ns == t0 + 3 * P  # then the grid as before
 
 
 def test_spin_behaviour() -> None:
@@ -178,8 +185,9 @@ def test_adjust_moves_the_grid() -> None:
 
 
 def test_continue_grid_keeps_the_phase_and_counts_no_skip() -> None:
-    """A hand-over (the enable's grid to the loop, on a DC bus): the next deadline is the first of
-    the same grid not yet past, at the phase adjust() gave it; the ticks passed are not skipped."""
+    """A hand-over (the enable's grid to the loop, on a DC bus): the next cycle runs at once for
+    the last tick of the same grid passed, at the phase adjust() gave it; the ticks passed are not
+    skipped."""
     ft, clk = make()
     first = clk.start()
     clk.adjust(-300)
@@ -187,14 +195,14 @@ def test_continue_grid_keeps_the_phase_and_counts_no_skip() -> None:
     ft.work(3 * P + 1000)  # the hand-over took three periods and a µs
     clk.continue_grid()
     info = clk.wait()
-    assert info.deadline_ns == first - 300 + 4 * P  # on the grid, the first deadline not yet past
-    assert info.skipped == 0 and clk.skipped_total == 0
-    assert clk.wait().deadline_ns == first - 300 + 5 * P
+    assert info.deadline_ns == first - 300 + 3 * P  # on the grid, the last tick passed
+    assert info.lateness_ns == 1000 and info.skipped == 0 and clk.skipped_total == 0
+    assert clk.wait().deadline_ns == first - 300 + 4 * P
     ft2, fresh = make()
     fresh.start()
     fresh.wait()
     ft2.work(3 * P + 1000)
-    assert fresh.wait().skipped == 3  # without it: an overrun, counted
+    assert fresh.wait().skipped == 2  # without it: an overrun, counted
 
 
 def _dc_run(drift_ppm: float, cycles: int, follow: bool, jitter_ns: int = 0, seed: int = 1) -> np.ndarray:

@@ -1114,3 +1114,35 @@ def test_the_server_spins_by_default_only_in_real_time_at_a_real_time_priority_o
     assert default_spin_us("realtime", 80) == (REALTIME_SPIN_US if two_cpus else 0.0)
     assert default_spin_us("realtime", None) == 0.0  # SCHED_OTHER: a spinner loses its wake-ups
     assert default_spin_us("lockstep", 80) == 0.0  # no cycle to expect
+
+
+def test_the_shutdown_of_a_dc_bus_leaves_op_right_after_its_last_frame():
+    """Before: after the shutdown's frames the bus stayed in OP until the link closed, the run's
+    summary and logs in between: every DC drive ended every real-time run of configs/ethercat_dc.toml
+    with SYNC0 events missed and a sync error (0x1C32:20), reported as a warning. Now SAFE-OP (where
+    nothing is supervised and the counters are read) follows the last frame; a bus without SYNC0
+    keeps OP until the link closes."""
+    from hil.runner import SHUTDOWN_CYCLES, DriveSession
+
+    class Link:
+        is_open = True
+
+        def __init__(self, dc_sync0) -> None:
+            self.dc_sync0, self.calls = dc_sync0, []
+
+        def exchange(self, rx):
+            self.calls.append("exchange")
+            return pdo.tx_image(6)
+
+        def collect_sync_errors(self):
+            self.calls.append("safe-op")
+            return []
+
+    for dc_sync0, expected in (((0, 1_000_000), ["exchange"] * SHUTDOWN_CYCLES + ["safe-op"]), (None, None)):
+        link = Link(dc_sync0)
+        session = DriveSession.__new__(DriveSession)
+        session.started, session.link, session.clock = True, link, "lockstep"
+        session.rx, session.tx = pdo.rx_image(6), pdo.tx_image(6)
+        session.shut_down()
+        session.shut_down()  # once
+        assert link.calls == (expected or ["exchange"] * SHUTDOWN_CYCLES)

@@ -25,6 +25,7 @@ from transport.scaling import DriveScaling
 
 REPO = Path(__file__).resolve().parent.parent
 N = 6
+P_NS = 1_000_000
 
 
 # Real-time runs use IDC with gentle gains: they test fault handling, and on a machine that does not
@@ -561,6 +562,57 @@ def test_the_rerun_reference_re_approaches_the_curve_start_and_runs_the_whole_cu
     assert shifted.curve_start_index == 5000 + rerun.curve_start_index
     assert shifted.curve_end_index == shifted.n_samples - 1 == 5000 + rerun.n_samples - 1
     assert np.array_equal(shifted.sample(5000 + 17)[0], rerun.q_rad[17])
+
+
+def test_the_resume_reference_is_computed_between_held_cycles_in_real_time(tmp_path):
+    """Before: the resume reference (6 ms for the default scenario) was computed without a frame,
+    and on a DC bus (configs/ethercat_dc.toml) every drive went to SAFE-OP with a sync error in 3
+    of 3 real-time runs with a resettable fault. Now each of its steps is followed by a cycle on
+    the loop's grid, logged; a step that overruns the period is followed by one at once (hil/clock.py),
+    so two frames are never more than a step apart. Lockstep: no cycle (the plant waits)."""
+    from test_clock import FakeTime
+
+    from hil.clock import DeadlineClock
+    from hil.console import as_console
+    from hil.cyclic import LoopStats, _held_while, _Loop
+
+    ft = FakeTime()
+    sent_ns: list[int] = []
+
+    class TimedLink(DroppingLink):
+        def exchange(self, rx):
+            sent_ns.append(ft.t)
+            return super().exchange(rx)
+
+    def plan(work_ns):  # a computation in steps, as controller.trajectory.rerun_reference_steps
+        for ns in work_ns:
+            ft.work(ns)
+            yield
+        return "the reference"
+
+    work_ns = [300_000] * 10 + [1_200_000, 200_000, 900_000]
+    for mode in ("realtime", "lockstep"):
+        session = Session(TimedLink())
+        path = tmp_path / f"{mode}.cyclelog"
+        opts = CycleOptions(period_s=0.001)
+        with CycleLogWriter(path, N, {}) as writer:
+            stats, console = LoopStats(mode), as_console(None)
+            loop = _Loop(session, ZeroLaw(), Reference(100), writer, opts, mode, stats, console, None, 100)
+            if mode == "realtime":
+                loop.clock = DeadlineClock(P_NS, now_ns=ft.now_ns, sleep_s=ft.sleep_s, spin_ns=0)
+                loop.clock.start()
+            sent_ns.clear()
+            assert _held_while(loop, plan(work_ns)) == "the reference"
+        log = read_cycle_log(path)
+        if mode == "lockstep":
+            assert sent_ns == [] and len(log) == 0
+            continue
+        assert len(sent_ns) == len(work_ns) == len(log) and loop.k == len(work_ns)  # a cycle a step
+        # short steps: one frame a period, on the grid; after the 1.2 ms step one at once (a DC bus:
+        # still ahead of the SYNC0 event of its tick, 500 µs after it), then the grid again
+        assert np.diff(sent_ns).tolist() == [P_NS] * 9 + [1_200_000, 800_000, P_NS]
+        assert np.array_equal(log["cycle"], np.arange(len(work_ns)))
+        assert (log["controlword"] == session.rx["controlword"][0]).all()
 
 
 RESETTABLE = "[faults]\nresettable_codes = [0x4310]\nmax_fault_resets = {resets}\n"

@@ -162,8 +162,10 @@ def test_overruns_skip_ticks_and_warnings_are_rate_limited(tmp_path):
     assert log["skipped"][0] == 0
     for r in slow:  # record index = law step index
         assert log["overrun"][r] and log["compute_ns"][r] >= 2_500_000
-        assert log["skipped"][r + 1] >= 2, log["skipped"][r - 1 : r + 3]
-    # no catch-up burst: the record after an overrun waits for its tick, so it is on the grid
+        # the next cycle runs at once for the last tick passed (late), the ones before it skipped
+        assert log["skipped"][r + 1] >= 1, log["skipped"][r - 1 : r + 3]
+        assert 0 < log["lateness_ns"][r + 1] < PERIOD_NS, log["lateness_ns"][r - 1 : r + 3]
+    # no catch-up burst: one record for all the ticks passed, on the grid
     assert np.all(log["cycle"][1:] > log["cycle"][:-1])
     # warnings: at most one a second (300 follows 200 within 0.1 s: suppressed), the rest counted
     assert 1 <= len(console.warns) <= int(stats.wall_s) + 2, console.warns
