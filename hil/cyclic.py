@@ -363,7 +363,10 @@ def track(
             stats.stopped_by = _describe(stop)
             if not isinstance(stop, LinkLost) or isinstance(stop, BusLost):
                 react(loop, reaction)  # a peer known dead gets no frames: its watchdog stops it
-            _explain(stop, session.link)
+            _explain(stop, session.link)  # first: the sync error counters' reads take the emergencies
+            leave_sync0_supervision = getattr(session, "leave_sync0_supervision", None)
+            if mode == "realtime" and leave_sync0_supervision is not None and not isinstance(stop, LinkLost):
+                leave_sync0_supervision()  # the drives are stopped: no sync error on top (DC)
             raise
         finally:
             stats.wall_s = (time.monotonic_ns() - started) / 1e9

@@ -620,14 +620,15 @@ class DriveSession(CyclicBringUp):
                         self.scenario.cycle.max_missed_frames,
                         self._shutdown_pacing(),
                     )
-                    self._leave_sync0_supervision()
+                    self.leave_sync0_supervision()
         finally:
             self._close()
 
-    def _leave_sync0_supervision(self) -> None:
-        """After the last frame to drives on SYNC0: the bus to SAFE-OP at once, where their counters
-        are read (EthercatLink.collect_sync_errors). Left in OP, the milliseconds until the link
-        closes were SYNC0 events without outputs: a sync error on every drive after every run."""
+    def leave_sync0_supervision(self) -> None:
+        """After the last frame to drives on SYNC0 (the shutdown's, or a stopped run's reaction,
+        hil/cyclic.py track): the bus to SAFE-OP at once, where their counters are read
+        (EthercatLink.collect_sync_errors). Left in OP, the milliseconds until the link closes were
+        SYNC0 events without outputs: a sync error on every drive after every run."""
         if getattr(self.link, "dc_sync0", None) is not None:
             self.link.collect_sync_errors()
 
@@ -652,7 +653,7 @@ class DriveSession(CyclicBringUp):
             if wait is not None:
                 wait()
             self.tx = self.link.exchange(self.rx)
-        self._leave_sync0_supervision()
+        self.leave_sync0_supervision()
 
     def _close(self) -> None:
         self.link.close()

@@ -196,6 +196,26 @@ def test_a_drive_leaving_operation_enabled_stops_the_loop_and_restores(tmp_path)
     assert gc.isenabled()
 
 
+def test_a_stopped_real_time_run_leaves_sync0_supervision_after_its_reaction(tmp_path):
+    """A DC bus: after a drive fault the reaction stops every drive and the bus goes to SAFE-OP at
+    once (DriveSession.leave_sync0_supervision), before the milliseconds of the run's exit: left in
+    OP, every DC drive added a sync error to the fault (configs/ethercat_dc.toml, 2 of 2 runs)."""
+    calls = []
+
+    class StoppingLink(FakeLink):
+        def exchange(self, rx):
+            calls.append(int(rx["controlword"][0]))
+            return super().exchange(rx)
+
+    session = FakeSession(StoppingLink(fault_at=50))
+    session.leave_sync0_supervision = lambda: calls.append("safe-op")
+    with CycleLogWriter(tmp_path / "f.cyclelog", N, {}) as writer:
+        with pytest.raises(DriveFault, match="left Operation enabled"):
+            track(session, SlowLaw(), FakeReference(1000), writer, options=light_options())
+    assert calls.count("safe-op") == 1 and calls[-1] == "safe-op"
+    assert calls[-2] in (0x0002, 0x0000)  # after the reaction's frames (quick stop, disable voltage)
+
+
 def test_realtime_options_from_the_cycle_table():
     opts = CycleOptions.from_table(
         {
