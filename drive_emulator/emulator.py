@@ -61,6 +61,10 @@ ADDITIONAL_POSITION_ACTUAL = 0x60E4  # CiA 402: additional position actual value
 
 
 class DriveEmulator:
+    # () → (AL status, AL status code) per drive, set by a front with EtherCAT slave controllers
+    # (drive_emulator/ethercat/chain.py); None: the drives have no AL state (ZeroMQ, shared memory)
+    al_registers = None
+
     def __init__(self, config: EmulatorConfig, initial_q: np.ndarray | None = None):
         self.config = config
         self.n_drives = len(config.drives)

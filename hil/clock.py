@@ -109,6 +109,11 @@ class DeadlineClock:
         self.started = True
 
     @property
+    def last_wake(self) -> WakeInfo:
+        """What the last :meth:`wait` returned (the same object, overwritten by the next)."""
+        return self._info
+
+    @property
     def next_deadline_ns(self) -> int:
         """Deadline the next :meth:`wait` will target if no overrun happens."""
         return self._next

@@ -774,7 +774,7 @@ def react(loop: _Loop, reaction: str = "quick_stop") -> None:
 def _held_cycle_logger(loop: _Loop):
     """``on_cycle(tx, missed)`` for the cycles the master runs outside the law (reaction, fault
     reset, re-enable): each logged like the others, on the next grid tick, the reference held
-    where the loop stopped, the torque the drives were sent."""
+    where the loop stopped, the torque the drives were sent; on a DC bus the grid follows SYNC0."""
     session = loop.session
     record = _Record(loop.writer, session.link)
     counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
@@ -785,17 +785,26 @@ def _held_cycle_logger(loop: _Loop):
     def log_cycle(tx, missed):
         t0 = time.monotonic_ns()
         session.tx = tx  # current even if what runs these cycles raises (the reaction then sees it)
+        late = skipped = 0
+        if loop.clock is not None:  # real time: this cycle's wake, its ticks skipped on the grid
+            late, skipped = loop.clock.last_wake.lateness_ns, loop.clock.last_wake.skipped
+            loop.k += skipped
+            loop.stats.skipped += skipped
         q, qd = tx["position"] / counts_per_rad, tx["velocity"] / counts_per_rad
         rx = session.rx
         tau = rx["target_torque"] * nm_per_permille
         record.fill(
             loop.k * loop.period_s, loop.k, q, qd, q_hold, zero, zero, tau, zero, rx, rx["target_torque"], tx
         )
-        record.timing(0, 0, 0, 0, 0, missed)
+        record.timing(0, 0, 0, late, skipped, missed)
         record.finish(time.monotonic_ns() - t0, False)
         loop.stats.cycles += 1
         loop.stats.frames_missed += missed > 0
         loop.k += 1
+        if missed == 0 and loop.dc is not None:
+            # a DC bus: the grid goes on following SYNC0, as in the loop (a reaction and a re-enable
+            # take a second or more: at 100 ppm of drift, 100 µs of phase)
+            loop._follow_dc(session.link)
 
     return log_cycle
 

@@ -1,5 +1,6 @@
 """`hil emulate --live`: the drives' far side on a Foxglove WebSocket — the plant's true joint state,
-the motor torque, each drive's CiA-402 state and error code, the arm and its payload in 3D.
+the motor torque, each drive's CiA-402 state and error code (over EtherCAT its ESC's AL state and
+code too), the arm and its payload in 3D.
 
 A thread of the emulator process samples it ``rate_hz`` times a second (about ten numpy copies
 into a preallocated cycle record, a few µs under the GIL) and pushes the record into a cycle log
@@ -71,6 +72,8 @@ class EmulatorFeed:
             f["velocity_counts"][...] = tx["velocity"]
             f["torque_actual"][...] = tx["torque_actual"]
             f["error_code"][...] = tx["error_code"]
+            if emulator.al_registers is not None:  # EtherCAT: the ESCs' AL state (else 0, not known)
+                f["al_state"][...], f["al_status_code"][...] = emulator.al_registers()
             self.writer.push()
             k += 1
 

@@ -613,6 +613,21 @@ def test_the_resume_reference_is_computed_between_held_cycles_in_real_time(tmp_p
         assert np.diff(sent_ns).tolist() == [P_NS] * 9 + [1_200_000, 800_000, P_NS]
         assert np.array_equal(log["cycle"], np.arange(len(work_ns)))
         assert (log["controlword"] == session.rx["controlword"][0]).all()
+    # a DC bus: the held cycles' frames go on steering the grid onto SYNC0, as the loop's do
+    from hil.clock import DcPhaseServo
+
+    session = Session(TimedLink())
+    session.link.dc_time_ns = 7 * P_NS - 500_000 + 50_000  # each frame 50 µs behind its target
+    with CycleLogWriter(tmp_path / "dc.cyclelog", N, {}) as writer:
+        stats, console = LoopStats("realtime"), as_console(None)
+        loop = _Loop(session, ZeroLaw(), Reference(100), writer, opts, "realtime", stats, console, None, 100)
+        loop.clock = DeadlineClock(P_NS, now_ns=ft.now_ns, sleep_s=ft.sleep_s, spin_ns=0)
+        loop.dc, loop.dc_phase_ns, loop.dc_frames = DcPhaseServo(P_NS, 0, 500_000), np.zeros(100, np.int64), 0
+        loop.dc.locked = True
+        first = loop.clock.start()
+        _held_while(loop, plan([300_000] * 10))
+    assert loop.dc_frames == 10 and (loop.dc_phase_ns[:10] == 50_000).all()
+    assert loop.clock.next_deadline_ns < first + 10 * P_NS  # moved earlier, towards the target
 
 
 RESETTABLE = "[faults]\nresettable_codes = [0x4310]\nmax_fault_resets = {resets}\n"

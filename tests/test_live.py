@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -301,3 +302,53 @@ def test_emulate_live_serves_the_plants_side(tmp_path):
         np.testing.assert_allclose(message["q_rad"], home, atol=1e-3)  # braked at home
     drives = [json.loads(d) for t, _, d in got["messages"] if t == "/hil/drives"]
     assert drives and all(state == "SWITCH_ON_DISABLED" for state in drives[-1]["state"])
+
+
+@pytest.mark.slow
+@pytest.mark.root
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root for veth pairs and raw sockets")
+def test_emulate_live_over_ethercat_shows_each_escs_al_state(veth_pair, patient_soem):
+    """Before: `hil emulate --transport ethercat --live` showed every drive's AL state as UNKNOWN
+    (the feed read only the CiA-402 side). Now the ESCs' AL status and code, as a master reads
+    them: INIT before any master, OP while one exchanges process data."""
+    import signal
+    import threading
+
+    from conftest import start_ethercat_emulator
+
+    from transport import pdo
+    from transport.ethercat_link import EthercatLink
+
+    master_if, drives_if = veth_pair
+    port = free_port()
+    emulate = start_ethercat_emulator(drives_if, "--live", f"127.0.0.1:{port}")
+    done = threading.Event()
+
+    def master() -> None:  # after the first INIT samples: OP, process data for a few seconds
+        time.sleep(2.0)
+        link = EthercatLink(master_if, 6)
+        link.open()
+        try:
+            rx = pdo.rx_image(6)
+            while not done.wait(0.001):
+                link.exchange(rx)
+        finally:
+            link.close()
+
+    def al(messages) -> list[list[str]]:
+        return [json.loads(d)["al_state"] for t, _, d in messages if t == "/hil/drives"]
+
+    thread = threading.Thread(target=master, daemon=True)
+    thread.start()
+    try:
+        got = asyncio.run(foxglove_client(port, timeout_s=120, enough=lambda m: ["OP"] * 6 in al(m)[-3:]))
+    finally:
+        done.set()
+        thread.join(30)
+        emulate.send_signal(signal.SIGINT)
+        out, err = emulate.communicate(timeout=60)
+    assert emulate.returncode == 0, err[-3000:]
+    states = [tuple(row) for row in al(got["messages"])]
+    # (the feed's first samples may come before the ESCs exist: UNKNOWN, not known yet)
+    assert ("INIT",) * 6 in states and states[-1] == ("OP",) * 6, (states[0], states[-1])
+    assert states.index(("INIT",) * 6) < states.index(("OP",) * 6)

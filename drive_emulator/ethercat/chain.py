@@ -187,7 +187,13 @@ class EscChain:
         self._error_codes = np.zeros(self.n, dtype=np.int64)
         if self.faults is not None:
             self.faults.on_op_loss = self._op_loss
+        emulator.al_registers = self.al_registers  # what `hil emulate --live` shows of the ESCs
         self.refresh_inputs()
+
+    def al_registers(self) -> tuple[list[int], list[int]]:
+        """Each drive's AL status (0x0130: state and error bit) and AL status code (0x0134), as a
+        master reads them."""
+        return [esc.al_status for esc in self.drive_escs], [esc.al_status_code for esc in self.drive_escs]
 
     # -- plant ------------------------------------------------------------------------------------
     def _rx_records(self) -> np.ndarray:
