@@ -728,12 +728,12 @@ def stop_drives(link, rx, tx, scaling, reaction="quick_stop", max_missed=3, wait
                 missed = 0
             except FrameMissed:
                 missed += 1
-                if missed > max_missed:
-                    return tx
             except LinkError:
                 return tx
             if on_cycle is not None:
                 on_cycle(tx, missed)
+            if missed > max_missed:
+                return tx
     return tx
 
 
@@ -800,6 +800,7 @@ def _held_cycle_logger(loop: _Loop):
         record.finish(time.monotonic_ns() - t0, False)
         loop.stats.cycles += 1
         loop.stats.frames_missed += missed > 0
+        loop.missed = missed
         loop.k += 1
         if missed == 0 and loop.dc is not None:
             # a DC bus: the grid goes on following SYNC0, as in the loop (a reaction and a re-enable
@@ -819,6 +820,11 @@ def recover(loop: _Loop, recovery: FaultRecovery, reaction: str = "quick_stop") 
     react(loop, reaction)
     if not session.link.is_open:
         raise LinkLost("the link closed during the fault reaction")
+    if loop.missed > loop.opts.max_missed_frames:  # the reaction ended on a silent bus
+        raise BusLost(
+            f"{loop.missed} consecutive cycles without an answer in the fault reaction "
+            f"(limit [cycle].max_missed_frames = {loop.opts.max_missed_frames})"
+        )
     counts_per_rad = np.array(session.scaling.counts_per_rad, dtype=np.float64)
     rerun = _held_while(loop, recovery.rerun(session.tx["position"] / counts_per_rad))
     wait = loop.clock.wait if loop.clock is not None else None
@@ -845,7 +851,7 @@ def _held_while(loop: _Loop, steps: Generator[None, None, Any]) -> Any:
         return run_steps(steps)
     session = loop.session
     log_cycle = _held_cycle_logger(loop)
-    missed = 0
+    missed = loop.missed
     while True:
         try:
             next(steps)

@@ -564,6 +564,29 @@ def test_the_rerun_reference_re_approaches_the_curve_start_and_runs_the_whole_cu
     assert np.array_equal(shifted.sample(5000 + 17)[0], rerun.q_rad[17])
 
 
+def test_a_fault_reaction_that_ends_on_a_silent_bus_is_named_so(tmp_path):
+    """Before: the reaction's stop returned after max_missed_frames misses without a word, and the
+    recovery went on holding until its own misses said "while holding". Now the cause is named
+    where it happened, and no reset is tried."""
+
+    class Recovery:
+        def refusal(self, tx):
+            return None
+
+        def rerun(self, q_rad):
+            raise AssertionError("no resume reference after a silent reaction")
+            yield
+
+        def enable(self, tx, wait, on_cycle):
+            raise AssertionError("no re-enable after a silent reaction")
+
+    link = DroppingLink(drop=set(range(51, 400)), fault_at=50)  # silent from the reaction on
+    session = Session(link)
+    with CycleLogWriter(tmp_path / "r.cyclelog", N, {}) as writer:
+        with pytest.raises(BusLost, match="consecutive cycles without an answer in the fault reaction"):
+            track(session, ZeroLaw(), Reference(200), writer, recovery=Recovery())
+
+
 def test_the_resume_reference_is_computed_between_held_cycles_in_real_time(tmp_path):
     """Before: the resume reference (6 ms for the default scenario) was computed without a frame,
     and on a DC bus (configs/ethercat_dc.toml) every drive went to SAFE-OP with a sync error in 3
