@@ -47,7 +47,8 @@ def _paced(seconds: float, period_s: float, exchange) -> tuple[np.ndarray, np.nd
     lateness = np.empty(n_max)
     overruns = count = 0
     clock = DeadlineClock(int(period_s * 1e9), spin_ns=100_000)
-    end = clock.start() - clock.period_ns + int(seconds * 1e9)
+    end = time.monotonic_ns() + int(seconds * 1e9)
+    clock.start()
     while count < n_max and time.monotonic_ns() < end:
         info = clock.wait()
         correction_ns = exchange()
