@@ -1138,11 +1138,12 @@ def test_the_shutdown_of_a_dc_bus_leaves_op_right_after_its_last_frame():
             self.calls.append("safe-op")
             return []
 
-    for dc_sync0, expected in (((0, 1_000_000), ["exchange"] * SHUTDOWN_CYCLES + ["safe-op"]), (None, None)):
+    frames = ["exchange"] * SHUTDOWN_CYCLES
+    for dc_sync0, expected in (((0, 1_000_000), [*frames, "safe-op"]), (None, frames)):
         link = Link(dc_sync0)
         session = DriveSession.__new__(DriveSession)
         session.started, session.link, session.clock = True, link, "lockstep"
         session.rx, session.tx = pdo.rx_image(6), pdo.tx_image(6)
         session.shut_down()
         session.shut_down()  # once
-        assert link.calls == (expected or ["exchange"] * SHUTDOWN_CYCLES)
+        assert link.calls == expected
