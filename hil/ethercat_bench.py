@@ -283,6 +283,9 @@ def bench_lrw(
     n_max = int(seconds / period_s) + 1
     frame_us = np.empty(n_max)
     frame_good = np.zeros(n_max, dtype=bool)  # its working counter as expected
+    # when each exchange ended (its answer or its timeout; monotonic): a stall anywhere between two
+    # lies between their ends
+    ended_ns = np.zeros(n_max, dtype=np.int64)
     frames = 0
     first_error = None  # the cycle of the first working-counter error
     servo = None  # a DC bus: the frames kept on the SYNC0 grid, as hil run keeps them
@@ -301,6 +304,7 @@ def bench_lrw(
             if frames < n_max:
                 frame_us[frames] = link.round_trip_ns / 1e3
                 frame_good[frames] = good
+                ended_ns[frames] = time.monotonic_ns()
                 frames += 1
         return None if servo is None else servo.update(link.dc_time_ns)
 
@@ -317,6 +321,7 @@ def bench_lrw(
         finally:
             link.close()
     count = len(r)
+    gap_max_us, gap_before_error_us = _frame_gaps_us(ended_ns[:frames], first_error)
     # The round trip of the cyclic exchange: frames whose working counter was right (a drive out of
     # OP answers another frame, on another path)
     f = frame_us[:frames][frame_good[:frames]]
@@ -339,10 +344,33 @@ def bench_lrw(
         "skipped_deadlines": skipped,
         "wkc_errors": wkc_errors,
         "first_wkc_error_cycle": first_error,
+        # the longest time between the ends of two exchanges, and the longest in the few up to the first
+        # working-counter error: a DC drive leaves OP when outputs miss two SYNC0 events within a
+        # few cycles (esc.py), so a bus lost to a stall of the master shows a gap of 2 periods or more
+        "frame_gap_max_us": gap_max_us,
+        "frame_gap_before_first_error_us": gap_before_error_us,
         # a DC bus: the drives' 0x1C32 counters, read at the end (two SYNC0 events without outputs
         # within a few cycles, a master stall of a millisecond or two, is a sync error: SAFE-OP)
         "sync_errors": None if sync_errors is None else format_sync_errors(sync_errors, every=True),
     }
+
+
+# The frames before a first working-counter error in which the stall that caused it lies: the
+# SSC's sync error counter (+3 a missed SYNC0 event, -1 a good one, the error at 4) forgets a
+# miss after 3 good cycles, and the drives answer the frame after the error out of OP.
+FRAMES_BEFORE_ERROR = 8
+
+
+def _frame_gaps_us(ended_ns: np.ndarray, first_error: int | None) -> tuple[float | None, float | None]:
+    """→ (the longest time between the ends of two exchanges, the longest among the
+    FRAMES_BEFORE_ERROR up to the first error's (None without one)), µs."""
+    gaps_us = np.diff(ended_ns) / 1e3
+    if not gaps_us.size:
+        return None, None
+    before = None
+    if first_error is not None and first_error > 0:
+        before = float(gaps_us[max(0, first_error - FRAMES_BEFORE_ERROR) : first_error].max())
+    return float(gaps_us.max()), before
 
 
 def bench_veth(
@@ -430,6 +458,7 @@ def _bench_veth(n_drives: int, seconds: float, clock: str, rt_priority: int | No
             "plant_steps",
             "skipped_ticks",
             "watchdog_trips",
+            "sync0_skipped",  # SYNC0 events the server slept through, summed over the drives
             "cpu_s",  # the server's CPU time over the bus session (bring-up and bench), spin included
             "answer_p50_us",  # from a frame read to its reply ready to send (server.AnswerTimes)
             "answer_p99_us",
@@ -454,8 +483,19 @@ def format_result(e: dict) -> str:
         f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
         f"WKC errors {e['wkc_errors']}"
         + (
-            f" (the first at cycle {e['first_wkc_error_cycle']})"
+            f" (the first at cycle {e['first_wkc_error_cycle']}"
+            + (
+                f", after a gap of {e['frame_gap_before_first_error_us']:.0f} µs between two exchanges"
+                if e.get("frame_gap_before_first_error_us") is not None
+                else ""
+            )
+            + ")"
             if e.get("first_wkc_error_cycle") is not None
+            else ""
+        )
+        + (
+            f"; longest gap between exchanges {e['frame_gap_max_us']:.0f} µs"
+            if e.get("frame_gap_max_us")
             else ""
         )
         + (f"; sync error counters (0x1C32): {e['sync_errors']}" if e.get("sync_errors") else "")

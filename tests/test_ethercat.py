@@ -323,6 +323,14 @@ def test_hil_bench_ethercat_measures_the_lrw_against_a_bare_echo_on_the_same_pai
     print("\n" + format_result(result))
 
 
+def _lost_to_a_measured_stall(result: dict) -> bool:
+    """A DC bench's first working-counter error came after a stall of the master: a gap of two
+    periods or more between two exchanges just before it, two SYNC0 events without outputs. (A
+    stall of the ESCs' server is not one: it counts the events it slept through as one and reads
+    the frames queued first, esc.py.)"""
+    return result["frame_gap_before_first_error_us"] >= 2000
+
+
 def test_hil_bench_ethercat_measures_a_dc_bus_with_its_frmw():
     """`hil bench configs/ethercat_dc.toml --transport ethercat --esi <the DC drive>`: the master
     brings up the scenario's bus (mapping in PRE-OP, SYNC0), so SOEM's frame carries the FRMW of the
@@ -343,11 +351,50 @@ def test_hil_bench_ethercat_measures_a_dc_bus_with_its_frmw():
         and isinstance(result["sync_errors"], str)
     )
     assert result["frame_bytes"] == 160 + 20 and result["echo"]["frame_bytes"] == 180
-    assert result["cycles"] > 100 and result["wkc_errors"] < result["cycles"] // 10
+    assert result["cycles"] > 100
     server = result["server"]
-    if len(os.sched_getaffinity(0)) >= 2:  # the spin window, where the kernel polls
+    if result["wkc_errors"] >= result["cycles"] // 10:
+        # The drives left OP. On this 2-core VM the host sometimes does not run a vCPU for ~3 ms
+        # (README, EtherCAT), three SYNC0 events without a frame, and a real DC drive would leave
+        # OP too: allowed, but only as a stall the bench measured.
+        assert _lost_to_a_measured_stall(result), format_result(result)
+    elif len(os.sched_getaffinity(0)) >= 2:  # the spin window, where the kernel polls
         assert server["compiled_replies"] > result["cycles"] // 2, server
     assert "LRW + FRMW (DC)" in format_result(result)
+
+
+def test_hil_bench_ethercat_names_the_stall_that_lost_a_dc_bus(monkeypatch):
+    """A master that stalls 5 ms (five SYNC0 events without outputs) loses its DC drives to a sync
+    error (SAFE-OP, 0x001A), as a real drive would: the bench's report gives the cycle and the gap
+    between two exchanges before it, and the drives' sync error counters."""
+    from hil.bench import ethercat_bench
+    from hil.config import load_scenario
+    from hil.ethercat_bench import format_result
+    from transport.ethercat_link import EthercatLink
+
+    exchange, calls = EthercatLink.exchange, [0]
+
+    def stalling_exchange(self, rx):
+        calls[0] += 1
+        if calls[0] == 300:  # the master thread is not run for 5 ms, then goes on
+            time.sleep(0.005)
+        return exchange(self, rx)
+
+    monkeypatch.setattr(EthercatLink, "exchange", stalling_exchange)
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    result = ethercat_bench(
+        1.0,
+        scenario=load_scenario(configs / "ethercat_dc.toml"),
+        esi_path=configs / "profiles" / "hil_dc_drive.esi.xml",
+    )
+    report = format_result(result)
+    # (the machine's own ~3 ms stalls may have lost the bus before: then that one is the first)
+    assert result["first_wkc_error_cycle"] <= 299 + 3, report
+    assert result["wkc_errors"] >= result["cycles"] - 300 - 3, report  # out of OP until the end
+    assert result["frame_gap_max_us"] >= 5000 and _lost_to_a_measured_stall(result), report
+    assert f"the first at cycle {result['first_wkc_error_cycle']}, after a gap of" in report
+    assert "sync error 1" in result["sync_errors"], report  # 0x1C32:20 on the drives
+    print("\n" + report)
 
 
 def test_a_realtime_server_holds_cpu_dma_latency_and_a_lockstep_one_does_not():

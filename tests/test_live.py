@@ -317,6 +317,7 @@ def test_emulate_live_over_ethercat_shows_each_escs_al_state(veth_pair, patient_
     from conftest import start_ethercat_emulator
 
     from transport import pdo
+    from transport.errors import FrameMissed
     from transport.ethercat_link import EthercatLink
 
     master_if, drives_if = veth_pair
@@ -331,7 +332,10 @@ def test_emulate_live_over_ethercat_shows_each_escs_al_state(veth_pair, patient_
         try:
             rx = pdo.rx_image(6)
             while not done.wait(0.001):
-                link.exchange(rx)
+                try:
+                    link.exchange(rx)
+                except FrameMissed:  # one frame lost on a loaded machine: go on, as a master does
+                    pass
         finally:
             link.close()
 
