@@ -298,6 +298,13 @@ class ShmRing:
     def pushed(self) -> int:
         return self._w
 
+    def last(self, n: int) -> np.ndarray:
+        """A copy of the last ``n`` records pushed (fewer if fewer were; the slots keep a record
+        until the producer reuses them, whether or not the consumer has read it)."""
+        w, cap = self._w, self.capacity
+        n = max(0, min(n, w, cap))
+        return self._slots[np.arange(w - n, w) % cap].copy()
+
     def request_close(self) -> None:
         self._ctl[_CLOSING] = 1
 
@@ -544,6 +551,10 @@ class CycleLogWriter:
     @property
     def capacity(self) -> int:
         return self._ring.capacity
+
+    def last(self, n: int) -> np.ndarray:
+        """The last ``n`` records logged, from memory (an error message's look back)."""
+        return self._ring.last(n)
 
     # --- outside the loop -------------------------------------------------------------------
     def writer_alive(self) -> bool:

@@ -868,4 +868,30 @@ def _bus_lost(loop: _Loop, where: str, last: FrameMissed | None = None, missed: 
         f"cycle {loop.k}: {missed} consecutive cycles without an answer{where} "
         f"(limit [cycle].max_missed_frames = {loop.opts.max_missed_frames})"
         + ("" if last is None else f"; last: {last}")
+        + _longest_gap(loop, missed)
+    )
+
+
+# The cycles before a silence in which the stall that caused it lies: a DC drive leaves OP after
+# two SYNC0 events without outputs within a few cycles (the SSC's counter: +3 a miss, -1 a good
+# cycle, the error at 4, so a miss is forgotten after 3 good cycles), then the frames come back
+# short (the EtherCAT bench looks back as far).
+CYCLES_BEFORE_SILENCE = 8
+
+
+def _longest_gap(loop: _Loop, missed: int) -> str:
+    """Real time: the longest time between the wakes of two cycles logged among the silence and
+    the few before it (a cycle's wake is its tick on the grid plus its lateness; a stall anywhere,
+    asleep or in the exchange, lies between two wakes): about a period when the master was on time."""
+    if loop.clock is None:
+        return ""
+    records = loop.writer.last(missed + CYCLES_BEFORE_SILENCE)
+    if records.size < 2:
+        return ""
+    wake_ns = records["cycle"] * round(loop.period_s * 1e9) + records["lateness_ns"]
+    i = int(np.argmax(np.diff(wake_ns)))
+    cycles = records["cycle"]
+    return (
+        f"; the longest time between two wakes of the {records.size} cycles logged before: "
+        f"{(wake_ns[i + 1] - wake_ns[i]) / 1e3:.0f} µs (cycle {cycles[i]} to {cycles[i + 1]})"
     )

@@ -355,21 +355,17 @@ def bench_lrw(
     }
 
 
-# The frames before a first working-counter error in which the stall that caused it lies: the
-# SSC's sync error counter (+3 a missed SYNC0 event, -1 a good one, the error at 4) forgets a
-# miss after 3 good cycles, and the drives answer the frame after the error out of OP.
-FRAMES_BEFORE_ERROR = 8
-
-
 def _frame_gaps_us(ended_ns: np.ndarray, first_error: int | None) -> tuple[float | None, float | None]:
-    """→ (the longest time between the ends of two exchanges, the longest among the
-    FRAMES_BEFORE_ERROR up to the first error's (None without one)), µs."""
+    """→ (the longest time between the ends of two exchanges, the longest among the few up to the
+    first error's (hil.cyclic.CYCLES_BEFORE_SILENCE; None without an error)), µs."""
+    from hil.cyclic import CYCLES_BEFORE_SILENCE
+
     gaps_us = np.diff(ended_ns) / 1e3
     if not gaps_us.size:
         return None, None
     before = None
     if first_error is not None and first_error > 0:
-        before = float(gaps_us[max(0, first_error - FRAMES_BEFORE_ERROR) : first_error].max())
+        before = float(gaps_us[max(0, first_error - CYCLES_BEFORE_SILENCE) : first_error].max())
     return float(gaps_us.max()), before
 
 

@@ -355,6 +355,23 @@ def test_ring_drops_when_consumer_stalls() -> None:
         ring.close(unlink=True)
 
 
+def test_ring_gives_back_its_last_records_across_the_wrap() -> None:
+    """ShmRing.last: what an error message looks back at (hil/cyclic.py), read or not."""
+    dt = record_dtype(2)
+    ring = ShmRing(dt, capacity=8)
+    try:
+        assert ring.last(3).size == 0
+        rec = np.zeros((), dt)
+        for k in range(11):  # the consumer frees slots as it goes, so the ring wraps
+            rec["cycle"] = k
+            assert ring.push(rec)
+            ring.commit(1)
+        assert ring.last(3)["cycle"].tolist() == [8, 9, 10]
+        assert ring.last(100)["cycle"].tolist() == list(range(3, 11))  # at most the capacity
+    finally:
+        ring.close(unlink=True)
+
+
 def test_dropped_counted_with_stalled_writer_process(tmp_path: Path) -> None:
     path = tmp_path / "stall.cyclelog"
     with CycleLogWriter(path, N_J, {}, flush_interval_s=0.005, capacity=64) as w:

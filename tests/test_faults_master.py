@@ -6,6 +6,7 @@ fault reaction of the loop."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -360,6 +361,40 @@ def test_more_lost_frames_than_the_policy_allows_stop_every_drive(tmp_path):
     quick_stop = cia402.CONTROLWORD_FOR[cia402.Command.QUICK_STOP]
     assert any(int(rx["controlword"][0]) == quick_stop for rx in link.received[80:])
     assert len(log) >= 83
+
+
+def test_a_lost_bus_in_real_time_names_the_longest_gap_before_it(tmp_path):
+    """A DC drive leaves OP when the master misses two SYNC0 events (a stall of 2 ms or more), and
+    the loop then sees only short working counters: its error gives the longest time between two
+    cycles' wakes just before the silence (read back from the log), here around a 3.3 ms stall in
+    cycle 50's exchange. Before, the message gave the missed cycles only, the stall in the log alone."""
+    from hil.clock import DeadlineClock
+    from hil.console import as_console
+    from hil.cyclic import LoopStats, _Loop
+
+    class StallingLink(DroppingLink):
+        def exchange(self, rx):
+            if self.calls + 1 == 51:  # cycle 50: the master not run for 3.3 ms
+                time.sleep(0.0033)
+            return super().exchange(rx)
+
+    link = StallingLink(drop=set(range(53, 400)))  # the drives out of OP from the next frames on
+    session = Session(link)
+    opts = CycleOptions(period_s=0.001, max_missed_frames=3)
+    with CycleLogWriter(tmp_path / "s.cyclelog", N, {}) as writer:
+        stats, console = LoopStats("realtime"), as_console(None)
+        loop = _Loop(session, ZeroLaw(), Reference(300), writer, opts, "realtime", stats, console, None, 300)
+        loop.clock = DeadlineClock(P_NS)
+        with pytest.raises(BusLost) as lost:
+            loop.run()
+    text = str(lost.value)
+    assert "4 consecutive cycles without an answer" in text, text
+    found = re.search(r"two wakes of the (\d+) cycles logged before: (\d+) µs \(cycle (\d+) to (\d+)\)", text)
+    assert found, text
+    logged, gap_us, first, second = map(int, found.groups())
+    assert logged == 4 + 8 and first >= loop.k - logged  # the silence and the 8 cycles before it
+    # around the stall: cycle 50's wake, then the next after 3.3 ms and more (or this VM's own stall)
+    assert gap_us >= 3300 and second > first, text
 
 
 def test_a_drive_fault_is_detected_the_cycle_it_arrives_and_every_drive_stops(tmp_path):
