@@ -478,24 +478,16 @@ def format_result(e: dict) -> str:
         f"wake lateness p99 {e['wake_lateness_p99_us']:.1f} µs; 1 kHz overruns {e['overruns']} "
         f"({100 * e['overruns'] / max(e['cycles'], 1):.3f} %), skipped {e['skipped_deadlines']}, "
         f"WKC errors {e['wkc_errors']}"
-        + (
-            f" (the first at cycle {e['first_wkc_error_cycle']}"
-            + (
-                f", after a gap of {e['frame_gap_before_first_error_us']:.0f} µs between two exchanges"
-                if e.get("frame_gap_before_first_error_us") is not None
-                else ""
-            )
-            + ")"
-            if e.get("first_wkc_error_cycle") is not None
-            else ""
-        )
-        + (
-            f"; longest gap between exchanges {e['frame_gap_max_us']:.0f} µs"
-            if e.get("frame_gap_max_us")
-            else ""
-        )
-        + (f"; sync error counters (0x1C32): {e['sync_errors']}" if e.get("sync_errors") else "")
     )
+    if e.get("first_wkc_error_cycle") is not None:
+        line += f" (the first at cycle {e['first_wkc_error_cycle']}"
+        if e.get("frame_gap_before_first_error_us") is not None:
+            line += f", after a gap of {e['frame_gap_before_first_error_us']:.0f} µs between two exchanges"
+        line += ")"
+    if e.get("frame_gap_max_us"):
+        line += f"; longest gap between exchanges {e['frame_gap_max_us']:.0f} µs"
+    if e.get("sync_errors"):
+        line += f"; sync error counters (0x1C32): {e['sync_errors']}"
     floors = (
         (
             "echo",

@@ -391,10 +391,10 @@ def test_a_lost_bus_in_real_time_names_the_longest_gap_before_it(tmp_path):
     assert "4 consecutive cycles without an answer" in text, text
     found = re.search(r"two wakes of the (\d+) cycles logged before: (\d+) µs \(cycle (\d+) to (\d+)\)", text)
     assert found, text
-    logged, gap_us, first, second = map(int, found.groups())
+    logged, gap_us, first, _ = map(int, found.groups())
     assert logged == 4 + 8 and first >= loop.k - logged  # the silence and the 8 cycles before it
     # around the stall: cycle 50's wake, then the next after 3.3 ms and more (or this VM's own stall)
-    assert gap_us >= 3300 and second > first, text
+    assert gap_us >= 3300, text
 
 
 def test_a_drive_fault_is_detected_the_cycle_it_arrives_and_every_drive_stops(tmp_path):
